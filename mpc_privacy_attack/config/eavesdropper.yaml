@@ -1,0 +1,2 @@
+eavesdropper:
+  ros__parameters: {}

@@ -1,0 +1,2 @@
+cloud:
+  ros__parameters: {}

@@ -1,0 +1,23 @@
+# The cloud's answer for one instance.
+uint8 STATUS_SOLVED = 0
+uint8 STATUS_ALMOST_SOLVED = 1
+uint8 STATUS_PRIMAL_INFEASIBLE = 2
+uint8 STATUS_DUAL_INFEASIBLE = 3
+uint8 STATUS_MAX_ITERATIONS = 4
+uint8 STATUS_MAX_TIME = 5
+uint8 STATUS_NUMERICAL_ERROR = 6
+uint8 STATUS_INVALID_INPUT = 7      # the cloud rejected the problem data (NaN, wrong sizes, not PSD, ...)
+uint8 STATUS_NO_STRUCTURE = 8       # an instance arrived for an epoch whose structure the cloud has not got
+
+std_msgs/Header header
+uint64 instance               # the instance this answers
+uint32 key_epoch              # the epoch of the structure used
+float64[] zeta                # ζ*_i (n_vars); empty unless status is SOLVED or ALMOST_SOLVED
+uint8 status                  # one of the STATUS_* constants
+string message                # human-readable reason when status is not SOLVED
+float64 objective             # ½ζᵀHζ + fᵀζ at ζ*
+uint32 iterations             # interior-point (or active-set) iterations
+float64 solve_time            # seconds spent in the solver
+float64 primal_residual       # max(0, Gζ − e) infinity norm
+float64 dual_residual         # ‖Hζ + f + Gᵀy‖∞
+string solver                 # back-end name, e.g. "clarabel"

@@ -1,0 +1,2 @@
+proxy:
+  ros__parameters: {}
