@@ -1,4 +1,10 @@
-"""The ``cloud`` node (placeholder until the ROS-system issue fills it)."""
+"""The ``cloud`` node: solves whatever QP it receives (Clarabel) and answers with a status.
+
+Subscribes ``/cloud/qp_structure`` (transient_local: a restarted cloud gets the current epoch at
+once), ``/cloud/separate_handshake`` and ``/cloud/qp_instance``; publishes ``/cloud/qp_solution``.
+All the work is in :class:`mpc_privacy_cloud.service.CloudService`; this node converts messages,
+and no message, however malformed, stops it.
+"""
 
 from __future__ import annotations
 
@@ -6,15 +12,88 @@ import sys
 
 from rclpy.node import Node
 
+from mpc_privacy_cloud import topics
+from mpc_privacy_cloud.msg_convert import MessageError, matrix_from_msg, vector_from_msg
+from mpc_privacy_cloud.qp import QPStatus
 from mpc_privacy_cloud.ros_main import run_node
+from mpc_privacy_cloud.ros_params import ParameterSet, non_negative, one_of, positive
+from mpc_privacy_cloud.service import NO_STRUCTURE, CloudAnswer, CloudService, StructureError
+
+_STATUS_CODES = {
+    QPStatus.SOLVED: 0, QPStatus.ALMOST_SOLVED: 1, QPStatus.PRIMAL_INFEASIBLE: 2,
+    QPStatus.DUAL_INFEASIBLE: 3, QPStatus.MAX_ITERATIONS: 4, QPStatus.MAX_TIME: 5,
+    QPStatus.NUMERICAL_ERROR: 6, QPStatus.INVALID_INPUT: 7, NO_STRUCTURE: 8,
+}
+
+
+def answer_to_msg(answer: CloudAnswer):
+    """``QPSolution`` message of a :class:`CloudAnswer`."""
+    from mpc_privacy_msgs.msg import QPSolution
+
+    msg = QPSolution(instance=int(answer.instance), key_epoch=int(answer.key_epoch),
+                     status=_STATUS_CODES[answer.status], message=answer.message,
+                     objective=float(answer.objective), iterations=int(answer.iterations),
+                     solve_time=float(answer.solve_time), primal_residual=float(answer.primal_residual),
+                     dual_residual=float(answer.dual_residual), solver=answer.solver)
+    msg.zeta = answer.zeta
+    return msg
 
 
 class CloudNode(Node):
-    """Declares its parameters, logs them, and spins."""
+    """Honest-but-curious cloud (Definition 1): follows the protocol, sees no key."""
 
-    def __init__(self) -> None:
-        super().__init__("cloud")
-        self.get_logger().info("cloud node up")
+    def __init__(self, name: str = "cloud", **kwargs) -> None:
+        super().__init__(name, **kwargs)
+        self.params = ParameterSet(self, {
+            "eps": (1e-9, "Clarabel gap/feasibility tolerance", positive),
+            "max_iter": (200, "Clarabel iteration limit", positive),
+            "time_budget": (0.0, "seconds per solve (0 = no limit)", non_negative),
+            "direct_solve_method": ("qdldl", "Clarabel's LDL back-end", one_of("qdldl", "faer")),
+        })
+        budget = self.params["time_budget"]
+        self.service = CloudService(eps=self.params["eps"], max_iter=self.params["max_iter"],
+                                    time_limit=budget if budget > 0 else None,
+                                    direct_solve_method=self.params["direct_solve_method"])
+        from mpc_privacy_msgs.msg import QPInstance, QPSolution, QPStructure
+
+        self._pub = self.create_publisher(QPSolution, topics.QP_SOLUTION, topics.stream_qos())
+        self.create_subscription(QPStructure, topics.QP_STRUCTURE, self._on_structure, topics.structure_qos())
+        self.create_subscription(QPInstance, topics.QP_INSTANCE, self._on_instance, topics.stream_qos())
+        self.rejected = 0
+        self.get_logger().info(f"cloud node up (solver clarabel, eps={self.params['eps']:g})")
+
+    def _warn(self, text: str) -> None:
+        self.rejected += 1
+        self.get_logger().warning(text, throttle_duration_sec=2.0)
+
+    def _on_structure(self, msg) -> None:
+        try:
+            n = int(msg.n_vars)
+            H = matrix_from_msg(msg.h, "h", shape=(n, n))
+            G = matrix_from_msg(msg.g, "g", shape=(int(msg.n_constraints), n), allow_empty=True)
+            F = matrix_from_msg(msg.f, "f", allow_empty=True)
+            O = matrix_from_msg(msg.o, "o", allow_empty=True)
+            W = vector_from_msg(msg.w, "w")
+            self.service.set_structure(int(msg.key_epoch), H, G, F=F, W=W, O=O)
+        except (MessageError, StructureError) as exc:
+            self._warn(f"rejected QP structure of epoch {msg.key_epoch}: {exc}")
+            return
+        self.get_logger().info(f"structure of key epoch {msg.key_epoch}: {n} variables, "
+                               f"{self.service.n_constraints} constraints")
+
+    def _on_instance(self, msg) -> None:
+        try:
+            f = vector_from_msg(msg.f, "f")
+            e = vector_from_msg(msg.e, "e", allow_inf=True)
+            x0 = vector_from_msg(msg.x0, "x0")
+        except MessageError as exc:
+            answer = CloudAnswer(int(msg.instance), int(msg.key_epoch), QPStatus.INVALID_INPUT,
+                                 message=str(exc))
+        else:
+            answer = self.service.solve(int(msg.instance), int(msg.key_epoch), f, e, x0)
+        if not answer.ok:
+            self._warn(f"instance {answer.instance}: {answer.status}: {answer.message}")
+        self._pub.publish(answer_to_msg(answer))
 
 
 def main(args: list[str] | None = None) -> int:

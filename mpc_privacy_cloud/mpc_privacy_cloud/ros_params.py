@@ -1,0 +1,60 @@
+"""Declared, described and validated ROS parameters (the ros2/demos pattern).
+
+``ParameterSet`` declares every parameter with a default and a description, and registers one
+on-set callback that runs each parameter's validator, so an invalid value is refused with a
+reason (``SetParametersResult(successful=False)``) instead of being discovered later.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+Validator = Callable[[Any], str | None]  # returns an error text, or None when valid
+
+
+def positive(value: Any) -> str | None:
+    """Validator: a number > 0."""
+    return None if isinstance(value, int | float) and value > 0 else "must be > 0"
+
+
+def non_negative(value: Any) -> str | None:
+    """Validator: a number ≥ 0."""
+    return None if isinstance(value, int | float) and value >= 0 else "must be >= 0"
+
+
+def one_of(*choices: str) -> Validator:
+    """Validator: one of the given strings."""
+    def check(value: Any) -> str | None:
+        return None if value in choices else f"must be one of {', '.join(choices)}"
+    return check
+
+
+class ParameterSet:
+    """Declare parameters on ``node`` and validate every later change."""
+
+    def __init__(self, node, spec: dict[str, tuple[Any, str, Validator | None]]) -> None:
+        from rcl_interfaces.msg import ParameterDescriptor
+
+        self._node = node
+        self._validators = {name: check for name, (_, _, check) in spec.items() if check is not None}
+        for name, (default, description, _) in spec.items():
+            node.declare_parameter(name, default, ParameterDescriptor(description=description))
+        for name, check in self._validators.items():
+            error = check(node.get_parameter(name).value)
+            if error:
+                raise ValueError(f"parameter {name!r}: {error}")
+        node.add_on_set_parameters_callback(self._on_set)
+
+    def _on_set(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+
+        for p in params:
+            check = self._validators.get(p.name)
+            error = check(p.value) if check else None
+            if error:
+                return SetParametersResult(successful=False, reason=f"{p.name}: {error}")
+        return SetParametersResult(successful=True)
+
+    def __getitem__(self, name: str) -> Any:
+        return self._node.get_parameter(name).value

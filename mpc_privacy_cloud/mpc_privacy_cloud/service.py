@@ -1,0 +1,207 @@
+"""The cloud's work, without ROS: keep the structure of the current key epoch, solve each instance.
+
+The cloud is honest-but-curious (Definition 1): it solves whatever QP it is given and never sees
+the key. :class:`CloudService` holds one solver per structure (built once per key epoch and
+updated in place per instance, eq:comp_trans) and answers every instance with a
+:class:`CloudAnswer` that carries a status instead of raising: malformed or non-convex data,
+instances of an unknown epoch and solver failures all come back as a status and a reason.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mpc_privacy_cloud.qp import ClarabelQPSolver, QPInputError, QPStatus
+
+Array = NDArray[np.float64]
+
+#: Relative asymmetry of H̃ tolerated before the structure is refused. H̃ = RᵀHR is formed in
+#: floating point from a symmetric H; its asymmetry is rounding, ~1e-16·‖R‖²‖H‖, far below this.
+SYMMETRY_TOLERANCE = 1e-9
+#: Smallest eigenvalue of H̃ relative to its largest that still counts as PSD (rounding of a
+#: matrix with condition number up to ~1e12 stays above this).
+PSD_TOLERANCE = -1e-10
+
+
+class StructureError(ValueError):
+    """A QP structure cannot be used (non-square, asymmetric, indefinite, non-finite …)."""
+
+
+@dataclass(frozen=True)
+class CloudAnswer:
+    """The cloud's answer to one instance (what ``QPSolution`` carries)."""
+
+    instance: int
+    key_epoch: int
+    status: QPStatus | str
+    zeta: Array = field(default_factory=lambda: np.zeros(0))
+    message: str = ""
+    objective: float = float("nan")
+    iterations: int = 0
+    solve_time: float = 0.0
+    primal_residual: float = float("nan")
+    dual_residual: float = float("nan")
+    solver: str = "clarabel"
+
+    @property
+    def ok(self) -> bool:
+        """True when ``zeta`` is a usable optimum."""
+        return isinstance(self.status, QPStatus) and self.status.ok
+
+
+NO_STRUCTURE = "no_structure"
+
+
+def check_hessian(H: Array) -> Array:
+    """Validate a QP Hessian: square, finite, symmetric and PSD up to rounding; return it symmetrised."""
+    if H.ndim != 2 or H.shape[0] != H.shape[1]:
+        raise StructureError(f"H must be square, got shape {H.shape}")
+    if not np.isfinite(H).all():
+        raise StructureError("H contains NaN or Inf")
+    scale = max(float(np.abs(H).max(initial=0.0)), 1e-300)
+    if float(np.abs(H - H.T).max(initial=0.0)) > SYMMETRY_TOLERANCE * scale:
+        raise StructureError("H is not symmetric")
+    Hs = 0.5 * (H + H.T)
+    if Hs.size:
+        eig = np.linalg.eigvalsh(Hs)
+        if eig[0] < PSD_TOLERANCE * max(abs(eig[-1]), 1e-300):
+            raise StructureError(f"H is not positive semidefinite (λ_min/λ_max = {eig[0] / eig[-1]:.3g})")
+    return Hs
+
+
+class CloudService:
+    """Solve the instances of the current dense-form structure (min ½ζᵀH̃ζ + f̃ᵀζ s.t. G̃ζ ≤ ẽ).
+
+    Parameters
+    ----------
+    eps, max_iter, time_limit, direct_solve_method:
+        Passed to :class:`~mpc_privacy_cloud.qp.ClarabelQPSolver` (time_limit in seconds is the
+        solver's time budget per instance; exceeding it gives status ``MAX_TIME``).
+    """
+
+    def __init__(
+        self,
+        *,
+        eps: float = 1e-9,
+        max_iter: int = 200,
+        time_limit: float | None = None,
+        direct_solve_method: str = "qdldl",
+    ) -> None:
+        self._options = {
+            "eps": eps, "max_iter": max_iter, "time_limit": time_limit,
+            "direct_solve_method": direct_solve_method,
+        }
+        self._solver: ClarabelQPSolver | None = None
+        self.key_epoch: int | None = None
+        self.n_vars = 0
+        self.n_constraints = 0
+        self.structures_received = 0
+        self._F: Array | None = None
+        self._W: Array | None = None
+        self._O: Array | None = None
+
+    def set_structure(
+        self,
+        key_epoch: int,
+        H: Array,
+        G: Array,
+        *,
+        F: Array | None = None,
+        W: Array | None = None,
+        O: Array | None = None,
+    ) -> None:
+        """Adopt the structure of ``key_epoch`` (builds the solver once). Raises StructureError.
+
+        ``F`` ``(n, nv)``, ``W`` ``(c,)`` and ``O`` ``(c, n)`` are given only by mechanisms that
+        send the dense matrices themselves; instances then carry ``x0`` and the cloud forms
+        ``f = Fᵀx0`` and ``e = W + O x0`` (eq:LQ_merged).
+        """
+        Hs = check_hessian(np.asarray(H, dtype=np.float64))
+        nv = Hs.shape[0]
+        G_ = np.asarray(G, dtype=np.float64).reshape(-1, nv) if np.size(G) else np.zeros((0, nv))
+        if not np.isfinite(G_).all():
+            raise StructureError("G contains NaN or Inf")
+        extras = {"F": F, "W": W, "O": O}
+        for name, value in extras.items():
+            if value is not None and not np.isfinite(np.asarray(value, dtype=np.float64)).all():
+                raise StructureError(f"{name} contains NaN or Inf")
+        F_ = None if F is None or not np.size(F) else np.asarray(F, dtype=np.float64)
+        if F_ is not None and (F_.ndim != 2 or F_.shape[1] != nv):
+            raise StructureError(f"F must have {nv} columns, got shape {F_.shape}")
+        W_ = None if W is None or not np.size(W) else np.asarray(W, dtype=np.float64).reshape(-1)
+        O_ = None if O is None or not np.size(O) else np.asarray(O, dtype=np.float64)
+        if (W_ is None) != (O_ is None):
+            raise StructureError("W and O must be sent together")
+        if W_ is not None and O_ is not None and (W_.size != G_.shape[0] or O_.shape[0] != G_.shape[0]):
+            raise StructureError(f"W and O must have {G_.shape[0]} rows (the rows of G)")
+        try:
+            solver = ClarabelQPSolver(Hs, G_, **self._options)
+        except QPInputError as exc:
+            raise StructureError(str(exc)) from None
+        self._solver = solver
+        self._F, self._W, self._O = F_, W_, O_
+        self.key_epoch = int(key_epoch)
+        self.n_vars, self.n_constraints = Hs.shape[0], G_.shape[0]
+        self.structures_received += 1
+
+    @property
+    def ready(self) -> bool:
+        """True once a structure has been adopted."""
+        return self._solver is not None
+
+    def _instance_data(self, f: Array | None, e: Array | None, x0: Array | None) -> tuple[Array, Array] | str:
+        """``(f, e)`` of an instance: as sent, or formed from ``x0`` with the sent ``F, W, O``."""
+        x = None if x0 is None or not np.size(x0) else np.asarray(x0, dtype=np.float64).reshape(-1)
+        if (f is None or not np.size(f)) and self._F is not None:
+            if x is None or x.size != self._F.shape[0] or not np.isfinite(x).all():
+                return f"x0 must be a finite vector of size {self._F.shape[0]}"
+            f = self._F.T @ x
+        if (e is None or not np.size(e)) and self._W is not None and self._O is not None:
+            if x is None or x.size != self._O.shape[1] or not np.isfinite(x).all():
+                return f"x0 must be a finite vector of size {self._O.shape[1]}"
+            e = self._W + self._O @ x
+        f_ = np.zeros(0) if f is None else np.asarray(f, dtype=np.float64).reshape(-1)
+        e_ = np.zeros(0) if e is None else np.asarray(e, dtype=np.float64).reshape(-1)
+        return f_, e_
+
+    def solve(
+        self, instance: int, key_epoch: int, f: Array | None, e: Array | None, x0: Array | None = None
+    ) -> CloudAnswer:
+        """Solve one instance; never raises — problems come back as a status and a message."""
+        if self._solver is None or key_epoch != self.key_epoch:
+            have = "none" if self.key_epoch is None else str(self.key_epoch)
+            return CloudAnswer(instance, key_epoch, NO_STRUCTURE,
+                               message=f"no structure for key epoch {key_epoch} (have {have})")
+        data = self._instance_data(f, e, x0)
+        if isinstance(data, str):
+            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=data)
+        f_, e_ = data
+        problem = None
+        if f_.size != self.n_vars:
+            problem = f"f has {f_.size} entries, expected {self.n_vars}"
+        elif e_.size != self.n_constraints:
+            problem = f"e has {e_.size} entries, expected {self.n_constraints}"
+        elif not np.isfinite(f_).all():
+            problem = "f contains NaN or Inf"
+        elif np.isnan(e_).any() or np.isneginf(e_).any():
+            problem = "e contains NaN or -Inf"
+        if problem is not None:
+            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=problem)
+        start = time.perf_counter()
+        try:
+            res = self._solver.solve(f_, e_)
+        except (QPInputError, ValueError) as exc:
+            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=str(exc))
+        wall = time.perf_counter() - start
+        return CloudAnswer(
+            instance=instance, key_epoch=key_epoch, status=res.status,
+            zeta=res.x if res.ok else np.zeros(0),
+            message="" if res.status is QPStatus.SOLVED else res.status.value,
+            objective=float(res.objective), iterations=int(res.iterations),
+            solve_time=float(res.solve_time) if res.solve_time > 0 else wall,
+            primal_residual=float(res.primal_residual), dual_residual=float(res.dual_residual),
+        )
