@@ -1,20 +1,106 @@
-"""The ``eavesdropper`` node (placeholder until the ROS-system issue fills it)."""
+"""The ``eavesdropper`` node: sees exactly what the cloud receives and sends, and learns from it.
+
+Subscribes ``/cloud/qp_structure`` (transient_local, so joining late loses nothing of the current
+epoch), ``/cloud/qp_instance`` and ``/cloud/qp_solution``; runs the strongest attack the observed
+mechanism admits, incrementally (:class:`~mpc_privacy_attack.live.EavesdropperCore`), and
+publishes ``/attack/estimate`` per update. Errors against ground truth are filled only when a
+ground-truth model file is given (parameter ``ground_truth_model_file``).
+"""
 
 from __future__ import annotations
 
 import sys
 
+import numpy as np
 from rclpy.node import Node
 
+from mpc_privacy_attack.cloud_view import instance_view, solution_view, structure_view
+from mpc_privacy_attack.live import EavesdropperCore, Estimate, evaluate
+from mpc_privacy_cloud import topics
+from mpc_privacy_cloud.msg_convert import matrix_to_msg
 from mpc_privacy_cloud.ros_main import run_node
+from mpc_privacy_cloud.ros_params import ParameterSet, non_negative
 
 
 class EavesdropperNode(Node):
-    """Declares its parameters, logs them, and spins."""
+    """Honest-but-curious cloud's curiosity, as a node."""
 
-    def __init__(self) -> None:
-        super().__init__("eavesdropper")
+    def __init__(self, name: str = "eavesdropper", **kwargs) -> None:
+        super().__init__(name, **kwargs)
+        self.params = ParameterSet(self, {
+            "ground_truth_model_file": ("", "model file to evaluate estimates against ('' = none)", None),
+            "state_dimension": (0, "n if the cloud knows it (0 = choose from singular-value gaps)", non_negative),
+            "log_every": (50, "log a compact line every this many estimates of an attack", non_negative),
+        })
+        n = self.params["state_dimension"] or None
+        self.core = EavesdropperCore(n=n)
+        self.truth = None
+        if self.params["ground_truth_model_file"]:
+            from mpc_privacy_plant.models import load_model
+
+            self.truth = load_model(self.params["ground_truth_model_file"])
+        from mpc_privacy_msgs.msg import AttackEstimate, QPInstance, QPSolution, QPStructure
+
+        self._msg = AttackEstimate
+        self._pub = self.create_publisher(AttackEstimate, topics.ATTACK_ESTIMATE, topics.stream_qos())
+        self.create_subscription(QPStructure, topics.QP_STRUCTURE,
+                                 lambda m: self._emit(self.core.on_structure(structure_view(m))),
+                                 topics.structure_qos())
+        self.create_subscription(QPInstance, topics.QP_INSTANCE,
+                                 lambda m: self._emit(self.core.on_instance(instance_view(m))), topics.stream_qos())
+        self.create_subscription(QPSolution, topics.QP_SOLUTION,
+                                 lambda m: self._emit(self.core.on_solution(solution_view(m))), topics.stream_qos())
+        self.published: list[Estimate] = []
+        self._counts: dict[str, int] = {}
         self.get_logger().info("eavesdropper node up")
+
+    def _emit(self, estimates: list[Estimate]) -> None:
+        for est in estimates:
+            self.published.append(est)
+            msg = self._msg(attack=est.attack, mechanism=est.mechanism, instances_used=est.instances_used,
+                            last_instance=max(est.last_instance, 0), a_hat=matrix_to_msg(est.A_hat),
+                            b_hat=matrix_to_msg(est.B_hat), residual_names=list(est.residuals),
+                            has_ground_truth=self.truth is not None,
+                            eig_rel_error=float("nan"), eps_a=float("nan"), eps_b=float("nan"))
+            msg.header.stamp = self.get_clock().now().to_msg()
+            msg.eig_real = np.real(est.eigenvalues).astype(np.float64)
+            msg.eig_imag = np.imag(est.eigenvalues).astype(np.float64)
+            msg.residuals = np.asarray(list(est.residuals.values()), dtype=np.float64)
+            text = ""
+            if self.truth is not None:
+                ev = evaluate(est, self.truth.A, self.truth.B)
+                msg.eig_rel_error = ev["eig_rel_error"] if ev["eig_rel_error"] is not None else float("nan")
+                msg.eps_a = ev["eps_A"] if ev["eps_A"] is not None else float("nan")
+                msg.eps_b = ev["eps_B"] if ev["eps_B"] is not None else float("nan")
+                text = f", eig error {msg.eig_rel_error:.2e}"
+            self._pub.publish(msg)
+            count = self._counts[est.attack] = self._counts.get(est.attack, 0) + 1
+            every = self.params["log_every"]
+            if count == 1 or (every and count % every == 0):
+                eig = ", ".join(f"{z.real:.4f}{z.imag:+.4f}j" if abs(z.imag) > 1e-9 else f"{z.real:.4f}"
+                                for z in sorted(est.eigenvalues, key=lambda z: -abs(z)))
+                self.get_logger().info(f"{est.attack} after {est.instances_used} instances: "
+                                       f"eig(Â) = [{eig}]{text}")
+
+    def summary(self, model) -> dict:
+        """The ``attack`` entry of summary.json, evaluated against ``model`` (outside the cloud's view)."""
+        best = None
+        for name in ("theorem2", "exact_spectrum", "theorem3", "theorem6"):
+            if name in self.core.latest:
+                best = self.core.latest[name]
+                break
+        eig_true = [[float(z.real), float(z.imag)] for z in np.linalg.eigvals(model.A)]
+        if best is None:
+            return {"name": None, "instances_used": 0, "eig_true": eig_true, "eig_est": None,
+                    "eig_rel_error": None, "eps_A": None, "eps_B": None, "refusals": dict(self.core.refusals)}
+        ev = evaluate(best, model.A, model.B)
+        out = {"name": best.attack, "instances_used": best.instances_used, "eig_true": eig_true,
+               "eig_est": [[float(z.real), float(z.imag)] for z in best.eigenvalues],
+               "eig_rel_error": ev["eig_rel_error"], "eps_A": ev["eps_A"], "eps_B": ev["eps_B"],
+               "sign_ambiguous": best.sign_ambiguous}
+        out["all"] = {name: {"instances_used": e.instances_used, **evaluate(e, model.A, model.B)}
+                      for name, e in self.core.latest.items()}
+        return out
 
 
 def main(args: list[str] | None = None) -> int:

@@ -1,0 +1,36 @@
+"""What the cloud sees, as plain dicts of arrays, from either an rclpy message or a message
+decoded by rosbags (both have the same field names). Used by the live eavesdropper and by the
+offline analysis, so both feed :class:`~mpc_privacy_attack.live.EavesdropperCore` identically.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def _arr(values: Any) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64)
+
+
+def _mat(msg: Any) -> np.ndarray:
+    return _arr(msg.data).reshape(int(msg.rows), int(msg.cols))
+
+
+def structure_view(msg: Any) -> dict[str, Any]:
+    """``QPStructure`` → {epoch, mechanism, horizon, H, G, F, O, W}."""
+    return {"epoch": int(msg.key_epoch), "mechanism": str(msg.mechanism), "horizon": int(msg.horizon),
+            "H": _mat(msg.h), "G": _mat(msg.g), "F": _mat(msg.f), "O": _mat(msg.o), "W": _arr(msg.w)}
+
+
+def instance_view(msg: Any) -> dict[str, Any]:
+    """``QPInstance`` → {instance, epoch, f, e, x0}."""
+    return {"instance": int(msg.instance), "epoch": int(msg.key_epoch),
+            "f": _arr(msg.f), "e": _arr(msg.e), "x0": _arr(msg.x0)}
+
+
+def solution_view(msg: Any) -> dict[str, Any]:
+    """``QPSolution`` → {instance, epoch, zeta, status, solve_time}."""
+    return {"instance": int(msg.instance), "epoch": int(msg.key_epoch), "zeta": _arr(msg.zeta),
+            "status": int(msg.status), "solve_time": float(msg.solve_time)}

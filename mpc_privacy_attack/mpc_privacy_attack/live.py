@@ -1,0 +1,224 @@
+"""The curious cloud's bookkeeping, without ROS: feed it what the cloud sees, get estimates.
+
+:class:`EavesdropperCore` is used by the live ``eavesdropper`` node and by ``mpc-privacy analyze``
+alike, so the offline analysis of a bag reproduces the live estimates exactly (the same messages
+in the same order give the same numbers). It knows the scheme (Kerckhoffs, Standing Assumption):
+the mechanism name and horizon come with the structure; m and p follow from the dimensions.
+
+Which attack runs for which mechanism (design.md table; the strongest that applies):
+
+=============================  =====================================================================
+``dense_full``                 Theorem 2 on (H, F, G, W, O), once per structure
+``plain`` / ``dense``          Theorem 3 stream on (H, G, x₀ᵀF, W + Ox₀)
+``permuted``/``dense_permuted`` exact spectrum (issue 9: permutation hides nothing) + Theorem 5 stream
+``affine``                     exact spectrum on (G̃, ẽ)
+``affine_permuted[_rekeyed]``  exact spectrum on (G̃, ẽ) + Theorem 6 stream, per key epoch
+=============================  =====================================================================
+
+No rclpy import.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mpc_privacy_attack.attacks import AttackRefused, AttackResult, Theorem3Stream, Theorem6Stream, theorem2_full
+from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_spectrum_attack
+
+Array = NDArray[np.float64]
+
+EXACT_SPECTRUM_INSTANCES = 3  # instances of one key epoch the exact-spectrum attack waits for
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One published estimate (what ``AttackEstimate`` carries, before ground truth)."""
+
+    attack: str
+    mechanism: str
+    instances_used: int
+    last_instance: int
+    eigenvalues: NDArray[np.complex128]
+    A_hat: Array | None = None
+    B_hat: Array | None = None
+    residuals: dict[str, float] = field(default_factory=dict)
+    claims_A: bool = False  # True when the attack claims A itself (not up to similarity)
+    sign_ambiguous: bool = False  # spectrum known up to a global sign (exact spectrum attack)
+
+
+def _float_items(diag: dict[str, Any]) -> dict[str, float]:
+    return {k: float(v) for k, v in diag.items()
+            if isinstance(v, int | float | np.floating | np.integer) and not isinstance(v, bool)}
+
+
+@dataclass
+class _Epoch:
+    structure: dict[str, Any]
+    instances: dict[int, dict[str, Any]] = field(default_factory=dict)
+    order: list[int] = field(default_factory=list)
+    exact_done: bool = False
+    theorem6: Theorem6Stream | None = None
+    theorem3: Theorem3Stream | None = None
+    last_paired: int | None = None
+
+
+class EavesdropperCore:
+    """Turns the stream structure → instances → solutions into estimates (see the module table).
+
+    Parameters
+    ----------
+    n:
+        State dimension if the cloud knows it (side-knowledge); otherwise chosen from gaps.
+    theorem6_reg:
+        Relative Tikhonov weight of the Theorem 6 relaxation (see attacks.theorem6).
+    """
+
+    def __init__(self, *, n: int | None = None, theorem6_reg: float = 1e-6) -> None:
+        self.n = n
+        self.theorem6_reg = theorem6_reg
+        self._epochs: dict[int, _Epoch] = {}
+        self.latest: dict[str, Estimate] = {}
+        self.refusals: dict[str, str] = {}
+        self.instances_seen = 0
+
+    # -- dimensions from the public structure -----------------------------------------
+    @staticmethod
+    def dimensions(structure: dict[str, Any]) -> tuple[int, int, int]:
+        """``(N, m, p)`` from the structure: ``nv = Nm``, ``c = 2N(m + p)``."""
+        N = int(structure["horizon"])
+        nv = structure["H"].shape[0]
+        c = structure["G"].shape[0]
+        m = nv // N
+        p = c // (2 * N) - m if c else 0
+        return N, m, p
+
+    def on_structure(self, structure: dict[str, Any]) -> list[Estimate]:
+        """A (new) key epoch's structure; returns estimates that need only the structure."""
+        epoch = int(structure["epoch"])
+        if epoch in self._epochs:
+            return []
+        ep = _Epoch(structure)
+        self._epochs[epoch] = ep
+        for old in [e for e in self._epochs if e < epoch - 2]:
+            del self._epochs[old]
+        mech = structure["mechanism"]
+        N, m, p = self.dimensions(structure)
+        out: list[Estimate] = []
+        if mech == "dense_full" and structure["F"].size and structure["O"].size:
+            res = self._run("theorem2", lambda: theorem2_full(structure["H"], structure["F"], structure["G"],
+                                                              structure["W"], structure["O"], N, m, p, n=self.n))
+            if res is not None:
+                out.append(self._publish("theorem2", mech, res, 0, -1, claims_A=True))
+        if mech in ("plain", "dense"):
+            try:
+                ep.theorem3 = Theorem3Stream(structure["H"], structure["G"], N, m, p, n=self.n)
+            except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
+                self.refusals["theorem3"] = str(exc)
+        if mech.startswith("affine_permuted"):
+            ep.theorem6 = Theorem6Stream(reg=self.theorem6_reg, n=self.n)
+        return out
+
+    def on_instance(self, instance: dict[str, Any]) -> list[Estimate]:
+        """An instance sent to the cloud."""
+        ep = self._epochs.get(int(instance["epoch"]))
+        if ep is None:
+            return []
+        k = int(instance["instance"])
+        if k in ep.instances:
+            return []  # duplicate
+        ep.instances[k] = instance
+        ep.order.append(k)
+        self.instances_seen += 1
+        out: list[Estimate] = []
+        mech = ep.structure["mechanism"]
+        N, m, p = self.dimensions(ep.structure)
+        if ep.theorem3 is not None:
+            try:
+                ep.theorem3.update(instance["f"], instance["e"])
+                res = ep.theorem3.estimate(with_cost_set=False)
+            except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
+                self.refusals["theorem3"] = str(exc)
+            else:
+                out.append(self._publish("theorem3", mech, res, len(ep.order), k))
+        uses_exact = mech in ("permuted", "dense_permuted", "affine") or mech.startswith("affine_permuted")
+        if uses_exact and not ep.exact_done and len(ep.order) >= EXACT_SPECTRUM_INSTANCES and p > 0:
+            ep.exact_done = True
+            es = [ep.instances[i]["e"] for i in ep.order[:EXACT_SPECTRUM_INSTANCES]]
+            res = self._run("exact_spectrum",
+                            lambda: exact_spectrum_attack(ep.structure["G"], es, m=m, p=p, N=N, n=self.n))
+            if res is not None:
+                out.append(self._publish("exact_spectrum", mech, res, EXACT_SPECTRUM_INSTANCES, k,
+                                         sign_ambiguous=not res.diagnostics.get("global_sign_resolved", False)))
+        return out
+
+    def on_solution(self, solution: dict[str, Any]) -> list[Estimate]:
+        """The cloud's answer ζ*_i (status 0/1 = solved)."""
+        ep = self._epochs.get(int(solution["epoch"]))
+        if ep is None or ep.theorem6 is None or int(solution["status"]) not in (0, 1):
+            return []
+        k = int(solution["instance"])
+        inst = ep.instances.get(k)
+        if inst is None or (ep.last_paired is not None and k <= ep.last_paired):
+            return []
+        if ep.last_paired is not None and k != ep.last_paired + 1:
+            # a gap breaks the δ-dynamics eq:delta_system: restart the pairing
+            ep.theorem6 = Theorem6Stream(reg=self.theorem6_reg, n=self.n)
+        ep.last_paired = k
+        try:
+            ep.theorem6.update(inst["f"], solution["zeta"])
+            res = ep.theorem6.estimate()
+        except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
+            self.refusals["theorem6"] = str(exc)
+            return []
+        return [self._publish("theorem6", ep.structure["mechanism"], res, ep.theorem6.count, k)]
+
+    # -- helpers ----------------------------------------------------------------------
+    def _run(self, name: str, attack) -> AttackResult | None:
+        try:
+            return attack()
+        except (AttackRefused, ExactSpectrumError, ValueError, np.linalg.LinAlgError) as exc:
+            self.refusals[name] = str(exc)
+            return None
+
+    def _publish(self, name: str, mechanism: str, res: AttackResult, used: int, last: int, *,
+                 claims_A: bool = False, sign_ambiguous: bool = False) -> Estimate:
+        est = res.estimates
+        A = est.get("A", est.get("A_hat", est.get("A_t")))
+        B = est.get("B", est.get("B_t"))
+        eig = est.get("eigenvalues")
+        if eig is None and A is not None:
+            eig = np.linalg.eigvals(A)
+        estimate = Estimate(
+            attack=name, mechanism=mechanism, instances_used=int(used), last_instance=int(last),
+            eigenvalues=np.asarray(eig if eig is not None else [], dtype=np.complex128),
+            A_hat=None if A is None else np.asarray(A, dtype=np.float64),
+            B_hat=None if B is None else np.asarray(B, dtype=np.float64),
+            residuals=_float_items(res.diagnostics), claims_A=claims_A, sign_ambiguous=sign_ambiguous,
+        )
+        self.latest[name] = estimate
+        self.refusals.pop(name, None)
+        return estimate
+
+
+def evaluate(estimate: Estimate, A: Array, B: Array | None = None) -> dict[str, float | None]:
+    """Errors against ground truth (outside the cloud's view): eigenvalue error after optimal
+    matching (min over the global sign where the attack leaves it open), ε_A and ε_B where the
+    attack claims A and B themselves."""
+    from mpc_privacy_attack.attacks.metrics import eig_error
+
+    true = np.linalg.eigvals(A)
+    err: float | None = None
+    if estimate.eigenvalues.size:
+        err = eig_error(true, estimate.eigenvalues)
+        if estimate.sign_ambiguous:
+            err = min(err, eig_error(true, -estimate.eigenvalues))
+    eps_A = eps_B = None
+    if estimate.claims_A and estimate.A_hat is not None and estimate.A_hat.shape == A.shape:
+        eps_A = float(np.linalg.norm(estimate.A_hat - A) / np.linalg.norm(A))
+        if B is not None and estimate.B_hat is not None and estimate.B_hat.shape == B.shape:
+            eps_B = float(np.linalg.norm(estimate.B_hat - B) / np.linalg.norm(B))
+    return {"eig_rel_error": err, "eps_A": eps_A, "eps_B": eps_B}
