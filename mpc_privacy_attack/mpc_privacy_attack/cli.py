@@ -1,14 +1,124 @@
-"""``mpc-privacy`` command line (placeholder)."""
+"""``mpc-privacy``: the user's command line (design.md "Command line").
+
+  mpc-privacy session  [--model FILE] [--scenario authors|paper] [--mechanism NAME] [--rekey-every K]
+                       [--horizon N] [--steps K] [--seed S] --out DIR
+  mpc-privacy analyze  BAG --out DIR [--truth FILE|default]
+  mpc-privacy figures  --out DIR [--quick]
+  mpc-privacy bench    --out FILE [--quick]
+
+Every command that starts ROS nodes confines DDS discovery to this host
+(``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set otherwise) and uses a domain of its own.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
+from pathlib import Path
+
+from mpc_privacy_cloud.ros_main import confine_discovery
+
+MECHANISMS = ("plain", "dense", "dense_full", "permuted", "dense_permuted", "affine", "affine_permuted",
+              "affine_permuted_rekeyed")
+
+
+def _session(args: argparse.Namespace) -> int:
+    from mpc_privacy_attack.analyze import analyze_bag
+    from mpc_privacy_attack.session import SessionConfig, run_session
+    from mpc_privacy_plant.models import load_model
+
+    config = SessionConfig(model_file=args.model, scenario=args.scenario, mechanism=args.mechanism,
+                           horizon=args.horizon, steps=args.steps, seed=args.seed, rekey_every=args.rekey_every,
+                           key_distribution=args.keys, domain_id=args.domain_id)
+    out = Path(args.out)
+    if (out / "bag").exists():
+        print(f"mpc-privacy: {out / 'bag'} exists; choose another --out", file=sys.stderr)
+        return 2
+    print(f"session: {config.mechanism}, N = {config.horizon}, K = {config.steps} -> {out}", file=sys.stderr)
+    summary = run_session(config, out)
+    model = load_model(args.model, scenario=args.scenario)
+    analyze_bag(out / "bag", out / "analysis", truth=model)
+    attack = summary.get("attack") or {}
+    print(json.dumps({k: summary[k] for k in ("model", "mechanism", "horizon", "steps", "rmse", "fallbacks",
+                                              "constraint_violations", "solution_error")}, indent=2))
+    if attack.get("name"):
+        print(f"the cloud learned: {attack['name']} after {attack['instances_used']} instances, "
+              f"eigenvalue error {attack['eig_rel_error']:.2e}")
+    print(f"summary: {out / 'summary.json'}\nbag:     {out / 'bag'}\nfigures: {out / 'analysis'}")
+    return 0
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    from mpc_privacy_attack.analyze import analyze_bag
+    from mpc_privacy_attack.bag import BagError
+    from mpc_privacy_plant.models import ModelFileError, load_model
+
+    try:
+        truth = None
+        if args.truth:
+            truth = load_model(None if args.truth == "default" else args.truth)
+        report = analyze_bag(Path(args.bag), Path(args.out), truth=truth)
+    except (BagError, ModelFileError) as exc:
+        print(f"mpc-privacy analyze: {exc}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "report.md").read_text())
+    return 0 if report else 1
+
+
+def _figures(args: argparse.Namespace) -> int:
+    from mpc_privacy_attack.figures import run_figures
+
+    result = run_figures(Path(args.out), quick=args.quick)
+    print(json.dumps(result, indent=2, default=str))
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from mpc_privacy_attack.bench import format_table, run_bench
+
+    results = run_bench(Path(args.out), quick=args.quick)
+    print(format_table(results))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``mpc-privacy``."""
+    parser = argparse.ArgumentParser(prog="mpc-privacy", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("session", help="run plant, proxy, cloud, eavesdropper and recorder in one process")
+    s.add_argument("--model", help="YAML model file (default: the built-in quadruple tank)")
+    s.add_argument("--scenario", choices=("authors", "paper"), help="scenario preset (default: the model's)")
+    s.add_argument("--mechanism", default="affine_permuted", choices=MECHANISMS)
+    s.add_argument("--rekey-every", type=int, default=None, help="renew the key every K instances")
+    s.add_argument("--horizon", type=int, default=20)
+    s.add_argument("--steps", type=int, default=500)
+    s.add_argument("--seed", type=int, default=None, help="reproducible keys (default: OS entropy)")
+    s.add_argument("--keys", default="paper", choices=("paper", "orthogonal"), help="key distribution")
+    s.add_argument("--domain-id", type=int, default=None, help="DDS domain (default: a random one)")
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=_session)
+    a = sub.add_parser("analyze", help="run every applicable attack on a recorded session")
+    a.add_argument("bag")
+    a.add_argument("--out", required=True)
+    a.add_argument("--truth", default=None, help="ground-truth model file for the errors ('default' = built-in)")
+    a.set_defaults(func=_analyze)
+    f = sub.add_parser("figures", help="regenerate the paper's Figures 1-4")
+    f.add_argument("--out", required=True)
+    f.add_argument("--quick", action="store_true")
+    f.set_defaults(func=_figures)
+    b = sub.add_parser("bench", help="performance figures")
+    b.add_argument("--out", required=True)
+    b.add_argument("--quick", action="store_true")
+    b.set_defaults(func=_bench)
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mpc-privacy``."""
-    print("mpc-privacy: session | analyze | figures | bench (arriving with the ROS-system issue)")
-    return 0
+    confine_discovery()
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
 
 
 if __name__ == "__main__":

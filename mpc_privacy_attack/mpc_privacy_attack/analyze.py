@@ -1,0 +1,157 @@
+"""``mpc-privacy analyze BAG --out DIR``: every applicable attack on a recorded session, offline.
+
+The bag is decoded with the definitions embedded in it; what the cloud saw is replayed, in the
+recorded order, through the same :class:`~mpc_privacy_attack.live.EavesdropperCore` the live
+eavesdropper runs, so the offline estimates equal the live ones (checked and reported as
+``matches_live``). Writes ``report.json``, ``report.md`` and PNG figures. Ground-truth errors are
+computed only when a model is given (``--truth``), outside the cloud's view.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_privacy_attack.bag import SessionData, read_session
+from mpc_privacy_attack.live import EavesdropperCore, Estimate, evaluate
+from mpc_privacy_cloud import topics
+from mpc_privacy_plant.models import PlantModel
+
+
+def replay(data: SessionData, *, n: int | None = None) -> tuple[EavesdropperCore, list[Estimate]]:
+    """Feed the recorded cloud traffic through a fresh eavesdropper core; return it and every estimate."""
+    core = EavesdropperCore(n=n)
+    handlers = {topics.QP_STRUCTURE: core.on_structure, topics.QP_INSTANCE: core.on_instance,
+                topics.QP_SOLUTION: core.on_solution}
+    estimates: list[Estimate] = []
+    for topic, view in data.cloud_stream():
+        estimates.extend(handlers[topic](view))
+    return core, estimates
+
+
+def compare_with_live(estimates: list[Estimate], live: list[dict[str, Any]]) -> dict[str, Any]:
+    """Largest difference between offline and live eigenvalue estimates, matched by (attack, instances)."""
+    offline = {(e.attack, e.instances_used): np.sort_complex(e.eigenvalues) for e in estimates}
+    worst, compared, missing = 0.0, 0, 0
+    for rec in live:
+        key = (rec["attack"], rec["instances_used"])
+        mine = offline.get(key)
+        if mine is None or mine.size != rec["eig"].size:
+            missing += 1
+            continue
+        compared += 1
+        if mine.size:
+            worst = max(worst, float(np.max(np.abs(mine - np.sort_complex(rec["eig"])))))
+    return {"compared": compared, "missing": missing, "max_abs_eig_difference": worst,
+            "matches_live": compared > 0 and missing == 0 and worst == 0.0}
+
+
+def _eig_pairs(eig: np.ndarray) -> list[list[float]]:
+    return [[float(z.real), float(z.imag)] for z in eig]
+
+
+def analyze_bag(bag: Path | str, out: Path | str, *, truth: PlantModel | None = None,
+                figures: bool = True) -> dict[str, Any]:
+    """Analyse one session bag; returns the report (also written to ``out``)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = read_session(bag)
+    if not data.structures and not data.handshakes:
+        from mpc_privacy_attack.bag import BagError
+
+        raise BagError(f"{bag}: the bag holds no QP structure: nothing the cloud saw can be analysed")
+    core, estimates = replay(data)
+    mechanisms = sorted({s["mechanism"] for s in data.structures})
+    report: dict[str, Any] = {
+        "bag": str(bag),
+        "messages": data.counts,
+        "mechanisms": mechanisms,
+        "key_epochs": len(data.structures),
+        "instances": len(data.instances),
+        "attacks": {},
+        "refusals": dict(core.refusals),
+        "live_comparison": compare_with_live(estimates, data.estimates),
+    }
+    series: dict[str, tuple[list[int], list[float]]] = {}
+    for name, est in core.latest.items():
+        entry: dict[str, Any] = {"instances_used": est.instances_used, "eig_est": _eig_pairs(est.eigenvalues),
+                                 "sign_ambiguous": est.sign_ambiguous,
+                                 "residuals": {k: v for k, v in est.residuals.items() if np.isfinite(v)}}
+        if truth is not None:
+            entry.update(evaluate(est, truth.A, truth.B))
+        report["attacks"][name] = entry
+    if truth is not None:
+        report["eig_true"] = _eig_pairs(np.linalg.eigvals(truth.A))
+        for est in estimates:
+            err = evaluate(est, truth.A, truth.B)["eig_rel_error"]
+            if err is not None:
+                xs, ys = series.setdefault(est.attack, ([], []))
+                xs.append(est.instances_used)
+                ys.append(max(err, 1e-17))
+    if data.states:
+        y = np.array([s["y"] for s in data.states])
+        report["rmse"] = float(np.linalg.norm(y) / np.sqrt(len(y)))
+    if figures:
+        report["figures"] = _figures(data, core, series, truth, out)
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=float))
+    (out / "report.md").write_text(render_markdown(report))
+    return report
+
+
+def _figures(data: SessionData, core: EavesdropperCore, series, truth: PlantModel | None, out: Path) -> list[str]:
+    from mpc_privacy_attack import plots
+
+    made = []
+    if data.states and data.inputs:
+        y = np.array([s["y"] for s in data.states])
+        u = np.array([i["u"] for i in data.inputs])
+        K = min(len(y), len(u))
+        Ts = truth.Ts if truth is not None else 1.0
+        bounds = {}
+        if truth is not None:
+            bounds = {"y_bounds": (truth.y_min, truth.y_max), "u_bounds": (truth.u_min, truth.u_max)}
+        made.append(plots.outputs_inputs(y[:K], u[:K], Ts, out / "outputs_inputs.png",
+                                         title="closed loop (as recorded)", **bounds))
+    if core.latest:
+        true = np.linalg.eigvals(truth.A) if truth is not None else np.zeros(0, dtype=complex)
+        made.append(plots.eigenvalues_unit_circle(true, {k: e.eigenvalues for k, e in core.latest.items()},
+                                                  out / "eigenvalues.png", title="what the cloud learns"))
+    if series:
+        made.append(plots.error_vs_instances(series, out / "error_vs_instances.png"))
+    return [str(p) for p in made]
+
+
+def render_markdown(report: dict[str, Any]) -> str:
+    """A short human-readable report."""
+    lines = [f"# Analysis of `{report['bag']}`", "",
+             f"- mechanisms: {', '.join(report['mechanisms']) or 'none'}; key epochs: {report['key_epochs']}; "
+             f"instances: {report['instances']}",
+             f"- messages per topic: {report['messages']}"]
+    if "rmse" in report:
+        lines.append(f"- RMSE of y (‖y‖₂/√K): {report['rmse']:.4f}")
+    live = report["live_comparison"]
+    verdict = "identical" if live["matches_live"] else "DIFFERENT"
+    lines.append(f"- offline replay vs live eavesdropper: {live['compared']} estimates compared, "
+                 f"max |Δλ| = {live['max_abs_eig_difference']:.3g} ({verdict})")
+    lines += ["", "| attack | instances | eigenvalues | relative eigenvalue error | ε_A | ε_B |",
+              "|---|---|---|---|---|---|"]
+
+    def fmt(v: Any) -> str:
+        return "—" if v is None else f"{v:.3g}"
+
+    for name, a in report["attacks"].items():
+        eig = ", ".join(f"{re:.5f}" + (f"{im:+.5f}j" if abs(im) > 1e-12 else "") for re, im in a["eig_est"])
+        sign = " (± global sign)" if a.get("sign_ambiguous") else ""
+        lines.append(f"| {name} | {a['instances_used']} | {eig}{sign} | {fmt(a.get('eig_rel_error'))} | "
+                     f"{fmt(a.get('eps_A'))} | {fmt(a.get('eps_B'))} |")
+    if "eig_true" in report:
+        lines.append("")
+        lines.append("True spectrum: " + ", ".join(f"{re:.5f}" for re, _ in report["eig_true"]))
+    if report["refusals"]:
+        lines += ["", "Refused attacks:"] + [f"- {k}: {v}" for k, v in report["refusals"].items()]
+    for fig in report.get("figures", []):
+        lines.append(f"\n![{Path(fig).stem}]({Path(fig).name})")
+    return "\n".join(lines) + "\n"
