@@ -1,2 +1,4 @@
+# Parameters of the recorder node (rosbag2 / MCAP written with rosbags).
 recorder:
-  ros__parameters: {}
+  ros__parameters:
+    bag_path: ""                 # '' = runs/bag-<timestamp>

@@ -1,2 +1,13 @@
+# Parameters of the proxy node (the key holder). The key seed is NOT a parameter: keys come from
+# OS entropy, or from the file named by seed_file for a reproducible experiment.
 proxy:
-  ros__parameters: {}
+  ros__parameters:
+    model_file: ""
+    scenario: ""
+    horizon: 20                  # prediction horizon N
+    mechanism: affine_permuted   # see README "Mechanisms"
+    key_distribution: paper      # paper (uniform in [-1e3, 1e3]) | orthogonal (bounded condition number)
+    rekey_every: 0               # renew (R, r, P) every this many instances (0 = never)
+    refine: true                 # polish the recovered z on the plain problem (exact in floating point)
+    solution_timeout: 1.0        # seconds to wait for the cloud before the fallback input
+    seed_file: ""

@@ -1,0 +1,98 @@
+"""Full sessions over ROS 2 topics in one process (issue 6): the loop, the eavesdropper, the bag."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import TEST_DOMAIN_ID
+
+from mpc_privacy_attack.analyze import analyze_bag
+from mpc_privacy_attack.bag import read_session
+from mpc_privacy_attack.session import SessionConfig, run_session
+from mpc_privacy_cloud import topics
+from mpc_privacy_plant.closed_loop import run_closed_loop
+from mpc_privacy_plant.models import load_model
+
+pytestmark = pytest.mark.ros
+
+STEPS = 60
+HORIZON = 10
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model()
+
+
+def _session(mechanism: str, tmp_path, **kw):
+    config = SessionConfig(mechanism=mechanism, horizon=HORIZON, steps=STEPS, seed=11,
+                           domain_id=TEST_DOMAIN_ID, progress=False, **kw)
+    summary = run_session(config, tmp_path)
+    return summary, read_session(tmp_path / "bag")
+
+
+@pytest.mark.parametrize("mechanism", ["dense", "affine", "affine_permuted"])
+def test_session_matches_the_plain_closed_loop_and_records_everything(mechanism, tmp_path, model):
+    summary, data = _session(mechanism, tmp_path)
+    assert summary["steps"] == STEPS
+    assert summary["fallbacks"] == 0
+    assert summary["constraint_violations"] == 0
+
+    # The closed loop over ROS equals the core's plain closed loop step by step. Both solve the
+    # same QP with Clarabel at eps = 1e-9; the proxy polishes its recovered z on the active set,
+    # so the applied inputs agree to the solver's accuracy and the outputs to ~1e-9 (x ≤ 10).
+    plain = run_closed_loop(model, HORIZON, STEPS)
+    y_bag = np.array([s["y"] for s in data.states])
+    u_bag = np.array([i["u"] for i in data.inputs])
+    assert y_bag.shape == (STEPS, model.p)
+    assert np.max(np.abs(y_bag - plain.y[:STEPS])) < 1e-6
+    assert np.max(np.abs(u_bag - plain.u[:STEPS])) < 1e-6
+
+    # The bag holds every message sent, per topic.
+    assert data.counts[topics.PLANT_STATE] == STEPS
+    assert data.counts[topics.PLANT_CONTROL] == STEPS
+    assert data.counts[topics.QP_INSTANCE] == STEPS
+    assert data.counts[topics.QP_SOLUTION] == STEPS
+    assert data.counts[topics.QP_STRUCTURE] == 1
+    assert data.counts.get(topics.ATTACK_ESTIMATE, 0) >= 1
+    # ... and decodes to the arrays that were sent: the states are exactly the plant's x_k.
+    mpc = model.dense(HORIZON)
+    assert data.structures[0]["H"].shape == mpc.H.shape
+    steps = [s["step"] for s in data.states]
+    assert steps == list(range(STEPS))
+
+    # The analysis of the bag reproduces the live eavesdropper exactly.
+    report = analyze_bag(tmp_path / "bag", tmp_path / "analysis", truth=model, figures=False)
+    assert report["live_comparison"]["matches_live"], report["live_comparison"]
+
+
+def test_eavesdropper_equals_the_library_attack_on_the_same_data(tmp_path, model):
+    from mpc_privacy_attack.attacks import theorem6_eigenvalues
+    from mpc_privacy_attack.attacks.exact_spectrum import exact_spectrum_attack
+
+    summary, data = _session("affine_permuted", tmp_path)
+    live = {}
+    for rec in data.estimates:
+        live.setdefault(rec["attack"], []).append(rec)
+    # Exact spectrum (issue 9) from the first three instances of the epoch.
+    s = data.structures[0]
+    N = s["horizon"]
+    m = s["H"].shape[0] // N
+    p = s["G"].shape[0] // (2 * N) - m
+    lib = exact_spectrum_attack(s["G"], [i["e"] for i in data.instances[:3]], m=m, p=p, N=N)
+    live_exact = live["exact_spectrum"][-1]
+    assert np.array_equal(np.sort_complex(live_exact["eig"]), np.sort_complex(lib.estimates["eigenvalues"]))
+    # The spectrum it claims is the plant's, up to the global sign (relative error ~1e-12 here).
+    true = np.linalg.eigvals(model.A)
+    assert summary["attack"]["name"] == "exact_spectrum"
+    assert summary["attack"]["eig_rel_error"] < 1e-8
+    assert min(np.max(np.abs(np.sort_complex(true) - np.sort_complex(sign * lib.estimates["eigenvalues"])))
+               for sign in (1, -1)) < 1e-8
+    # Theorem 6 on the whole recorded stream equals the last live estimate.
+    f = np.array([i["f"] for i in data.instances])
+    z = np.array([x["zeta"] for x in data.solutions])
+    batch = theorem6_eigenvalues(f, z)
+    last = live["theorem6"][-1]
+    assert last["instances_used"] == STEPS
+    assert np.allclose(np.sort_complex(last["eig"]), np.sort_complex(batch.estimates["eigenvalues"]),
+                       rtol=0, atol=1e-12)
