@@ -25,13 +25,13 @@ PKG_SOURCES := $(shell find mpc_privacy_msgs mpc_privacy_cloud mpc_privacy_plant
 
 setup: $(STAMP_BUILD)
 
-$(STAMP_DEPS): requirements/ros-jazzy.txt requirements/python.txt tools/venv_hooks.sh
+$(STAMP_DEPS): requirements/ros-jazzy.txt requirements/python.txt .ci/venv_hooks.sh
 	@echo "==> creating $(VENV) and installing pinned ROS 2 Jazzy wheels and Python dependencies"
 	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install --quiet --disable-pip-version-check pip==25.3
 	$(VPY) -m pip install --quiet --disable-pip-version-check \
 		-r requirements/ros-jazzy.txt -r requirements/python.txt
-	bash tools/venv_hooks.sh $(VENV)
+	bash .ci/venv_hooks.sh $(VENV)
 	touch $@
 
 $(STAMP_BUILD): $(STAMP_DEPS) $(PKG_SOURCES)
@@ -40,7 +40,7 @@ $(STAMP_BUILD): $(STAMP_DEPS) $(PKG_SOURCES)
 		--base-paths mpc_privacy_msgs mpc_privacy_cloud mpc_privacy_plant mpc_privacy_attack --build-base $(BUILD) --install-base $(VENV) --merge-install --symlink-install \
 		--event-handlers console_cohesion- console_start_end- summary+ \
 		--cmake-args -DPython3_EXECUTABLE=$(abspath $(VPY)) -DBUILD_TESTING=OFF -Wno-dev
-	bash tools/venv_hooks.sh $(VENV) $(BUILD)
+	bash .ci/venv_hooks.sh $(VENV) $(BUILD)
 	touch $@
 
 test: setup

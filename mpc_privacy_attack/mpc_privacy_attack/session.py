@@ -12,6 +12,7 @@ import os
 import random
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,8 +60,13 @@ def _percentiles(values: list[float], scale: float = 1e3) -> dict[str, float | N
     return {"median": float(np.median(arr)), "p95": float(np.percentile(arr, 95))}
 
 
-def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | None = None) -> dict[str, Any]:
-    """Run one session and return its summary (also written to ``out/summary.json``)."""
+def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | None = None,
+                observer: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Run one session and return its summary (also written to ``out/summary.json``).
+
+    ``observer`` (tests, benchmarks) is called with the nodes by name after the run, before
+    they are destroyed.
+    """
     confine_discovery()
     import rclpy
     from rclpy.context import Context
@@ -120,6 +126,9 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
             print(f"\r  step {plant.sim.k}/{config.steps}", file=sys.stderr)
         wall = time.perf_counter() - start
         summary = build_summary(config, model, plant, proxy, cloud, eavesdropper, wall)
+        if observer is not None:
+            observer({"plant": plant, "proxy": proxy, "cloud": cloud, "recorder": recorder,
+                      "eavesdropper": eavesdropper})
     finally:
         for node in nodes:
             close = getattr(node, "close", None)
