@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.signal as sig
+
 from mpc_privacy_cloud.lti import (
     LTIError,
     is_controllable,

@@ -7,8 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from mpc_privacy_cloud.qp import ClarabelQPSolver, QPInputError, QPResult, QPStatus, solve_qp
 from scipy.optimize import lsq_linear
+
+from mpc_privacy_cloud.qp import ClarabelQPSolver, QPInputError, QPResult, QPStatus, solve_qp
 
 
 def _random_spd(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -162,3 +163,13 @@ def test_equality_constraints_match_kkt_solve() -> None:
     np.testing.assert_allclose(res.y, 0.0, atol=1e-8)
     with pytest.raises(QPInputError, match="b_eq"):
         ClarabelQPSolver(H, np.zeros((0, 6)), A_eq=E).solve(q, [])
+
+
+def test_time_limit_reported() -> None:
+    rng = np.random.default_rng(6)
+    H, G, q, b, _, _ = _qp_with_known_kkt(rng, nv=60, nc=120, n_active=10)
+    # 0.1 µs cannot cover even the set-up of one interior-point iteration on a 60-variable QP.
+    res = solve_qp(H, q, G, b, time_limit=1e-7)
+    assert res.status is QPStatus.MAX_TIME and not res.ok
+    with pytest.raises(QPInputError, match="time_limit"):
+        ClarabelQPSolver(H, G, time_limit=0.0)

@@ -9,8 +9,11 @@ A model is loaded from the YAML model-file format of ``design.md``::
     bounds: {u_min: […], u_max: […], y_min: […], y_max: […]}
     scenario: authors | paper | {name, x0, disturbance: {start, amplitude, decay}}
 
-and validated on load (:class:`ModelFileError` names the field and the
-problem): shapes, finiteness, controllability and observability (the paper's
+(``cost`` defaults to ``Q = 2I, R = I, P = 0``; ``bounds`` default to those of
+Section 6 for the quadruple tank and to "unbounded" for a ``discrete:`` plant;
+``scenario`` defaults to the ``authors`` preset) and validated on load
+(:class:`ModelFileError` names the field and the problem): shapes, finiteness,
+controllability and observability (the paper's
 standing assumption of Section 2), nonsingular ``A`` (Assumption "A_inv"),
 symmetric ``Q ⪰ 0``, ``R ≻ 0``, ``P ⪰ 0`` and bounds with ``lo < hi``.
 
@@ -36,7 +39,7 @@ from typing import Any
 import numpy as np
 import scipy.signal as sig
 import yaml
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from mpc_privacy_cloud.dense_mpc import DenseMPC, build_dense_mpc
 from mpc_privacy_cloud.lti import is_controllable, is_observable
@@ -87,7 +90,7 @@ class ModelFileError(ValueError):
     """A model file (or model dictionary) is malformed; the message names the field."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Scenario:
     """Initial state and input disturbance of a closed-loop run (Section 6).
 
@@ -112,7 +115,8 @@ class Scenario:
         """``d_0 … d_{K−1}`` stacked, shape ``(K, m)`` (vectorised :meth:`disturbance`)."""
         k = np.arange(K)
         active = k >= self.disturbance_start
-        scale = np.where(active, self.disturbance_decay ** np.where(active, k - self.disturbance_start, 0), 0.0)
+        steps = np.where(active, k - self.disturbance_start, 0)
+        scale = np.where(active, self.disturbance_decay**steps, 0.0)
         return scale[:, None] * self.disturbance_amplitude[None, :]
 
 
@@ -129,9 +133,8 @@ def scenario_preset(name: str, n: int = 4, m: int = 2) -> Scenario:
     amp = np.asarray(preset["amplitude"], dtype=np.float64)
     if x0.size != n or amp.size != m:
         raise ModelFileError(
-            f"scenario: preset {name!r} is defined for {x0.size if preset['x0'] else 'any number of'} states "
-            f"and {amp.size} inputs, the plant has {n} states and {m} inputs; give scenario.x0 and "
-            "scenario.disturbance explicitly"
+            f"scenario: preset {name!r} fits the quadruple tank ({x0.size} states, {amp.size} inputs), "
+            f"not this plant ({n} states, {m} inputs); give scenario.x0 and scenario.disturbance"
         )
     return Scenario(name=name, x0=x0, disturbance_start=int(preset["start"]),
                     disturbance_amplitude=amp, disturbance_decay=float(preset["decay"]))
@@ -143,7 +146,7 @@ SCENARIO_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlantModel:
     """A discrete LTI plant ``x⁺ = Ax + B(u + d), y = Cx`` (eq:lin_sys) with its MPC data.
 
