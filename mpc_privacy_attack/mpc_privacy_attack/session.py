@@ -13,7 +13,7 @@ import random
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,8 +40,15 @@ class SessionConfig:
     domain_id: int | None = None
     timeout: float = 600.0
     progress: bool = True
+    solution_timeout: float = 0.5
+    cloud_time_budget: float = 0.0
+    # Fault injection (issue 7): a fraction of instances lost on the way to the cloud; a cloud
+    # outage over [start, stop) steps (node destroyed, then a fresh one started); the
+    # eavesdropper and recorder joining at a later step.
     drop_fraction: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
+    drop_seed: int = 0
+    cloud_outage: tuple[int, int] | None = None
+    late_join_step: int = 0
 
 
 def pick_domain_id(requested: int | None) -> int:
@@ -89,30 +96,59 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
         def params(**kw: Any) -> list[Parameter]:
             return [Parameter(k, value=v) for k, v in kw.items()]
 
-        plant = PlantNode(model=model, context=ctx,
-                          parameter_overrides=params(steps=config.steps, mode="lockstep"))
+        plant = PlantNode(model=model, context=ctx, parameter_overrides=params(
+            steps=config.steps, mode="lockstep", deadline=max(2.0, 4 * config.solution_timeout)))
         proxy = ProxyNode(model=model, seed=config.seed, context=ctx, parameter_overrides=params(
             horizon=config.horizon, mechanism=config.mechanism, key_distribution=config.key_distribution,
-            rekey_every=config.rekey_every or 0))
-        cloud = CloudNode(context=ctx)
+            rekey_every=config.rekey_every or 0, solution_timeout=config.solution_timeout))
+
+        def make_cloud() -> CloudNode:
+            return CloudNode(context=ctx, parameter_overrides=params(
+                drop_fraction=config.drop_fraction, drop_seed=config.drop_seed,
+                time_budget=config.cloud_time_budget))
+
+        cloud = make_cloud()
+        clouds = [cloud]
         nodes += [plant, proxy, cloud]
-        recorder = eavesdropper = None
-        if config.record:
-            from mpc_privacy_attack.recorder_node import RecorderNode
+        observers: dict[str, Any] = {"recorder": None, "eavesdropper": None}
 
-            recorder = RecorderNode(context=ctx, bag_path=out / "bag")
-            nodes.append(recorder)
-        if config.eavesdrop:
-            from mpc_privacy_attack.eavesdropper_node import EavesdropperNode
+        def join_observers() -> None:
+            if config.record:
+                from mpc_privacy_attack.recorder_node import RecorderNode
 
-            eavesdropper = EavesdropperNode(context=ctx)
-            nodes.append(eavesdropper)
+                observers["recorder"] = RecorderNode(context=ctx, bag_path=out / "bag")
+            if config.eavesdrop:
+                from mpc_privacy_attack.eavesdropper_node import EavesdropperNode
+
+                observers["eavesdropper"] = EavesdropperNode(context=ctx)
+            for node in observers.values():
+                if node is not None:
+                    nodes.append(node)
+                    executor.add_node(node)
+
         for node in nodes:
             executor.add_node(node)
+        if config.late_join_step <= 0:
+            join_observers()
         start = time.perf_counter()
         last_report = 0
+        outage = config.cloud_outage
         while not plant.done:
             executor.spin_once(timeout_sec=0.05)
+            k = plant.sim.k
+            if config.late_join_step > 0 and observers["recorder"] is None and observers["eavesdropper"] is None \
+                    and k >= config.late_join_step:
+                join_observers()
+            if outage is not None and cloud is not None and outage[0] <= k < outage[1]:
+                executor.remove_node(cloud)
+                nodes.remove(cloud)
+                cloud.destroy_node()
+                cloud = None
+            elif outage is not None and cloud is None and k >= outage[1]:
+                cloud = make_cloud()
+                clouds.append(cloud)
+                nodes.append(cloud)
+                executor.add_node(cloud)
             if time.perf_counter() - start > config.timeout:
                 raise TimeoutError(f"session did not finish {config.steps} steps in {config.timeout} s")
             if config.progress and plant.sim.k - last_report >= max(1, config.steps // 20):
@@ -125,9 +161,10 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
         if config.progress:
             print(f"\r  step {plant.sim.k}/{config.steps}", file=sys.stderr)
         wall = time.perf_counter() - start
-        summary = build_summary(config, model, plant, proxy, cloud, eavesdropper, wall)
+        recorder, eavesdropper = observers["recorder"], observers["eavesdropper"]
+        summary = build_summary(config, model, plant, proxy, clouds, eavesdropper, wall)
         if observer is not None:
-            observer({"plant": plant, "proxy": proxy, "cloud": cloud, "recorder": recorder,
+            observer({"plant": plant, "proxy": proxy, "cloud": cloud, "clouds": clouds, "recorder": recorder,
                       "eavesdropper": eavesdropper})
     finally:
         for node in nodes:
@@ -159,7 +196,7 @@ def _solution_errors(model: PlantModel, N: int, states: list[np.ndarray], decisi
     return errors
 
 
-def build_summary(config: SessionConfig, model: PlantModel, plant, proxy, cloud, eavesdropper,
+def build_summary(config: SessionConfig, model: PlantModel, plant, proxy, clouds, eavesdropper,
                   wall: float) -> dict[str, Any]:
     """The summary.json of design.md from the nodes' records."""
     from mpc_privacy_plant.closed_loop import run_closed_loop
@@ -190,6 +227,13 @@ def build_summary(config: SessionConfig, model: PlantModel, plant, proxy, cloud,
         "max_abs_dy_vs_plain": dy,
         "solution_error": max(z_err) if z_err else None,
         "rekeys": proxy.core.counters.rekeys,
+        "faults": {
+            "dropped_instances": sum(len(c.dropped) for c in clouds),
+            "cloud_restarts": len(clouds) - 1,
+            "cloud_rejected_messages": sum(c.rejected for c in clouds),
+            "plant_rejected_inputs": plant.log.rejected_inputs,
+            "proxy_fallbacks": int(proxy.core.counters.decisions.get("fallback", 0)),
+        },
         "rejections": dict(proxy.core.counters.rejections),
         "wall_time_s": wall,
     }

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import sys
 
+import numpy as np
 from rclpy.node import Node
 
 from mpc_privacy_cloud import topics
 from mpc_privacy_cloud.msg_convert import MessageError, matrix_from_msg, vector_from_msg
 from mpc_privacy_cloud.qp import QPStatus
 from mpc_privacy_cloud.ros_main import run_node
-from mpc_privacy_cloud.ros_params import ParameterSet, non_negative, one_of, positive
+from mpc_privacy_cloud.ros_params import ParameterSet, fraction, non_negative, one_of, positive
 from mpc_privacy_cloud.service import NO_STRUCTURE, CloudAnswer, CloudService, StructureError
 
 _STATUS_CODES = {
@@ -49,7 +50,12 @@ class CloudNode(Node):
             "max_iter": (200, "Clarabel iteration limit", positive),
             "time_budget": (0.0, "seconds per solve (0 = no limit)", non_negative),
             "direct_solve_method": ("qdldl", "Clarabel's LDL back-end", one_of("qdldl", "faer")),
+            "drop_fraction": (0.0, "fault injection for tests: ignore this fraction of instances (0 = none)",
+                              fraction),
+            "drop_seed": (0, "seed of the fault injection's draws", non_negative),
         })
+        self._drop_rng = np.random.default_rng(self.params["drop_seed"])
+        self.dropped: list[int] = []
         budget = self.params["time_budget"]
         self.service = CloudService(eps=self.params["eps"], max_iter=self.params["max_iter"],
                                     time_limit=budget if budget > 0 else None,
@@ -82,6 +88,9 @@ class CloudNode(Node):
                                f"{self.service.n_constraints} constraints")
 
     def _on_instance(self, msg) -> None:
+        if self.params["drop_fraction"] > 0 and self._drop_rng.random() < self.params["drop_fraction"]:
+            self.dropped.append(int(msg.instance))  # simulated loss on the plant–cloud link
+            return
         try:
             f = vector_from_msg(msg.f, "f")
             e = vector_from_msg(msg.e, "e", allow_inf=True)

@@ -23,6 +23,11 @@ def non_negative(value: Any) -> str | None:
     return None if isinstance(value, int | float) and value >= 0 else "must be >= 0"
 
 
+def fraction(value: Any) -> str | None:
+    """Validator: a number in [0, 1)."""
+    return None if isinstance(value, int | float) and 0 <= value < 1 else "must be in [0, 1)"
+
+
 def one_of(*choices: str) -> Validator:
     """Validator: one of the given strings."""
     def check(value: Any) -> str | None:
