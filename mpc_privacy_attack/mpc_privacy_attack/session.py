@@ -40,7 +40,7 @@ class SessionConfig:
     domain_id: int | None = None
     timeout: float = 600.0
     progress: bool = True
-    solution_timeout: float = 0.5
+    solution_timeout: float = 2.0
     cloud_time_budget: float = 0.0
     # Fault injection (issue 7): a fraction of instances lost on the way to the cloud; a cloud
     # outage over [start, stop) steps (node destroyed, then a fresh one started); the

@@ -62,15 +62,19 @@ def check_hessian(H: Array) -> Array:
         raise StructureError(f"H must be square, got shape {H.shape}")
     if not np.isfinite(H).all():
         raise StructureError("H contains NaN or Inf")
-    scale = max(float(np.abs(H).max(initial=0.0)), 1e-300)
-    if float(np.abs(H - H.T).max(initial=0.0)) > SYMMETRY_TOLERANCE * scale:
+    scale = float(np.abs(H).max(initial=0.0))
+    if scale == 0.0:
+        return H.copy()
+    Hn = H / scale  # the checks are scale-free; dividing first avoids overflow near 1e308
+    if float(np.abs(Hn - Hn.T).max()) > SYMMETRY_TOLERANCE:
         raise StructureError("H is not symmetric")
-    Hs = 0.5 * (H + H.T)
-    if Hs.size:
-        eig = np.linalg.eigvalsh(Hs)
-        if eig[0] < PSD_TOLERANCE * max(abs(eig[-1]), 1e-300):
-            raise StructureError(f"H is not positive semidefinite (λ_min/λ_max = {eig[0] / eig[-1]:.3g})")
-    return Hs
+    try:
+        eig = np.linalg.eigvalsh(0.5 * (Hn + Hn.T))
+    except np.linalg.LinAlgError:
+        raise StructureError("H: eigenvalues did not converge") from None
+    if eig[0] < PSD_TOLERANCE * max(abs(eig[-1]), 1e-300):
+        raise StructureError(f"H is not positive semidefinite (λ_min/λ_max = {eig[0] / eig[-1]:.3g})")
+    return 0.5 * H + 0.5 * H.T
 
 
 class CloudService:
@@ -122,6 +126,8 @@ class CloudService:
         """
         Hs = check_hessian(np.asarray(H, dtype=np.float64))
         nv = Hs.shape[0]
+        if nv == 0:
+            raise StructureError("H has no variables")
         G_ = np.asarray(G, dtype=np.float64).reshape(-1, nv) if np.size(G) else np.zeros((0, nv))
         if not np.isfinite(G_).all():
             raise StructureError("G contains NaN or Inf")
@@ -140,7 +146,7 @@ class CloudService:
             raise StructureError(f"W and O must have {G_.shape[0]} rows (the rows of G)")
         try:
             solver = ClarabelQPSolver(Hs, G_, **self._options)
-        except QPInputError as exc:
+        except (QPInputError, ValueError, np.linalg.LinAlgError) as exc:
             raise StructureError(str(exc)) from None
         self._solver = solver
         self._F, self._W, self._O = F_, W_, O_

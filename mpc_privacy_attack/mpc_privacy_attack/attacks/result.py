@@ -15,7 +15,7 @@ import numpy as np
 __all__ = ["AttackRefused", "AttackResult", "gap_rank"]
 
 
-class AttackRefused(Exception):
+class AttackRefused(Exception):  # noqa: N818 (name fixed by the shared API contract)
     """An attack's precondition failed; ``.condition`` names it (e.g. ``"N >= 2n+1"``).
 
     The message says what failed and why; it never contains matrix data.

@@ -210,7 +210,8 @@ def polynomial_input_remark(dynamics: Callable[[Array, Array], Array], stage_cos
     )
 
 
-def structured_noise_remark(B_h: object, u_tilde: object, *, rtol: float = 1e-9) -> AttackResult:
+def structured_noise_remark(B_h: object, u_tilde: object, *, m: int | None = None,
+                            rtol: float = 1e-9) -> AttackResult:
     """Remark "Structured noise and signal privacy" (eq:high_C_input, eq:lin_trans_high, eq:Quk).
 
     Inputs: ``B_h = T̄BḠˡ (n̄, m̄)`` and the received inputs ``u_tilde (K, m̄)`` (rows
@@ -219,7 +220,9 @@ def structured_noise_remark(B_h: object, u_tilde: object, *, rtol: float = 1e-9)
     basis ``Ḡˡ_rs (m, m̄)`` of ``B_h`` gives ``Ḡˡ_rs ũ_k = Q̄u_k`` with an unknown invertible
     ``Q̄`` (eq:Quk): the noise is removed exactly. Estimates: ``m``, ``G_rs``, ``Qu (K, m)``.
     Refuses if ``B_h`` has full column rank (nothing is hidden by the noise, or the
-    full-column-rank side knowledge on ``B`` does not apply) or is zero.
+    full-column-rank side knowledge on ``B`` does not apply) or is zero. The side knowledge
+    itself cannot be checked from ``B_h`` alone (a rank-deficient ``B`` just shows a smaller
+    ``m``); if the cloud also knows ``m`` it is checked ("B full column rank": rank B_h = m).
     """
     Bh = as_matrix(B_h, "B_h")
     mb = Bh.shape[1]
@@ -231,10 +234,14 @@ def structured_noise_remark(B_h: object, u_tilde: object, *, rtol: float = 1e-9)
     _, s, Vt = np.linalg.svd(Bh)
     if s[0] == 0.0:
         raise AttackRefused("B_h nonzero", "B_h is zero")
-    m, gap = gap_rank(s, rtol=rtol)
-    if m >= mb:
+    rank, gap = gap_rank(s, rtol=rtol)
+    if rank >= mb:
         raise AttackRefused("B full column rank with m < m_bar",
                             f"B_h has full column rank {mb}: no kernel to remove the noise from")
+    if m is not None and rank != m:
+        raise AttackRefused("B full column rank", f"rank B_h = {rank} differs from the known m = {m}: "
+                            "B is not of full column rank, ker B_h is larger than ker G_bar^l")
+    m = rank
     G_rs = Vt[:m]
     kernel = Vt[m:].T
     return AttackResult(

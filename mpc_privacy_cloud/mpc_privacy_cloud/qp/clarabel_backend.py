@@ -119,6 +119,8 @@ class ClarabelQPSolver:
     ) -> None:
         H_ = _as_matrix(H, "H")
         G_ = _as_matrix(G, "G")
+        if H_.shape[0] == 0:  # Clarabel panics (a Rust index error) on a problem without variables
+            raise QPInputError("the QP has no variables")
         E_ = sp.csc_matrix((0, H_.shape[0])) if A_eq is None else _as_matrix(A_eq, "A_eq")
         self._P = _check_hessian(H_)
         self._H = (self._P + sp.triu(self._P, k=1, format="csc").T).tocsc()

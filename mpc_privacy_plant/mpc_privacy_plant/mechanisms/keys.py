@@ -39,10 +39,10 @@ DistributionName = Literal["paper", "orthogonal"]
 
 __all__ = [
     "DenseKey",
-    "MechanismKeyError",
     "KeyGenerationError",
     "KeySerialisationError",
     "KeySpec",
+    "MechanismKeyError",
     "SeparateKey",
     "key_spec",
     "make_rng",
@@ -52,6 +52,7 @@ __all__ = [
     "random_matrix",
     "random_offset",
     "random_permutation",
+    "random_row_scaling",
 ]
 
 #: Maximum number of redraws before :class:`KeyGenerationError` is raised.
@@ -189,6 +190,11 @@ def random_offset(size: int, spec: KeySpec, rng: np.random.Generator) -> Array:
     return rng.uniform(-spec.offset_scale, spec.offset_scale, size=size)
 
 
+def random_row_scaling(size: int, rng: np.random.Generator, *, spread: float = 10.0) -> Array:
+    """Positive scalings ``(size,)`` log-uniform in ``[1/spread, spread]`` (rows of bound maps)."""
+    return np.exp(rng.uniform(-np.log(spread), np.log(spread), size=size))
+
+
 def random_permutation(size: int, rng: np.random.Generator) -> NDArray[np.int64]:
     """Uniformly random permutation of ``range(size)``: row ``i`` of ``P`` is row ``perm[i]`` of ``I``."""
     return rng.permutation(size).astype(np.int64)
@@ -290,8 +296,8 @@ class SeparateKey(_Secret):
     when the input map is affine).
     """
 
-    __slots__ = ("F", "F1", "G", "G_l", "S", "S_l", "T", "T_l", "r1", "r2", "r3")
-    _fields = ("T", "F", "G", "S", "T_l", "G_l", "S_l", "r1", "r2", "r3", "F1")
+    __slots__ = ("F", "F1", "G", "G_l", "S", "S_l", "T", "T_l", "c_u", "c_y", "d_u", "d_y", "r1", "r2", "r3")
+    _fields = ("T", "F", "G", "S", "T_l", "G_l", "S_l", "r1", "r2", "r3", "F1", "d_u", "d_y", "c_u", "c_y")
     T: Array
     F: Array
     G: Array
@@ -303,9 +309,13 @@ class SeparateKey(_Secret):
     r2: Array
     r3: Array
     F1: Array | None
+    d_u: Array
+    d_y: Array
+    c_u: Array
+    c_y: Array
 
     def __init__(self, epoch: int, *, T: Array, F: Array, G: Array, S: Array,
                  T_l: Array, G_l: Array, S_l: Array, r1: Array, r2: Array, r3: Array,
-                 F1: Array | None = None) -> None:
+                 d_u: Array, d_y: Array, c_u: Array, c_y: Array, F1: Array | None = None) -> None:
         super().__init__(epoch, T=T, F=F, G=G, S=S, T_l=T_l, G_l=G_l, S_l=S_l,
-                         r1=r1, r2=r2, r3=r3, F1=F1)
+                         r1=r1, r2=r2, r3=r3, F1=F1, d_u=d_u, d_y=d_y, c_u=c_u, c_y=c_y)

@@ -1,0 +1,634 @@
+"""Exact spectrum attack on the affine-and-permutation mechanism (R, r, P).
+
+The cloud receives ``G̃ = P G R`` and, per instance ``i``, ``ẽ_i = P(W + O x_i − G r)``
+(eq:gen_trans_param, with G, W, O of eq:constraint_all_block_matrices) under a fixed key
+over a few instances (Assumption "multiple_MPC", Assum: multiple_MPC). By Kerckhoffs it knows
+N, the mechanism and the box structure ``G = col(I, −I, 𝓖, −𝓖)``. The attack:
+
+1. Rows come in ``±`` pairs. Rows whose bound ``ẽ`` does not change between instances have a
+   zero ``O``-row: they are the input rows ``±R``; the others are ``±𝓖R``. (When fast decay
+   makes late output rows look constant too, the bound widths ``ẽ_a + ẽ_b`` separate them.)
+2. One row of each input pair gives ``R̂ = DΠR``; ``M = (𝓖R) R̂⁻¹ = D'Π' 𝓖 Πᵀ D`` is 𝓖 up
+   to signed row and column permutations.
+3. The zero pattern of 𝓖 (block lower triangular: ``u_j`` reaches ``y_k`` only for
+   ``k > j``) orders rows and columns in time (peeling the rows of the earliest output time);
+   a beam search over the signed permutations of each time step aligns the block-Toeplitz
+   structure and yields the Markov parameters ``h(k) = C A^{k−1} B`` (eq:markov) up to an
+   input/output relabelling and the global sign ``h(k) ↦ (−1)^{k−1} h(k)``.
+4. Ho–Kalman (Lemma 1, lem:G_known) gives (A, B, C) up to similarity, hence spec(A) up to
+   the global sign (the data cannot fix it: it is a symmetry of every observation). With the
+   labels fixed, ``R̂`` is the key up to ``I_N ⊗ S_u`` (S_u a signed permutation), so the
+   transformation is removed and Theorem 3 (thrm:GWOx0HFx0) applies as without it.
+
+With ``R = I`` (permutation alone) the same steps apply: the cloud recovers G itself up to
+the relabelling, hence the Markov parameters, (A, B, C) up to similarity and the bound
+ranges ``u_max − u_min``, ``y_max − y_min``: permuting constraints hides nothing.
+
+Floating-point thresholds are derived from the data: the bound variation is compared with
+the rounding scale of ``ẽ``, and the entries of ``M`` with ``eps·κ(R̂)·‖M‖`` (the forward
+error of the solve with ``R̂``).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+
+from .ho_kalman import HoKalmanResult, ho_kalman
+from .result import AttackRefused, AttackResult
+
+Array = NDArray[np.float64]
+
+__all__ = [
+    "ExactSpectrumError",
+    "align_block_toeplitz",
+    "exact_spectrum_attack",
+    "pair_rows",
+    "rekey_study",
+    "separate_rows",
+    "signed_permutations",
+    "time_order",
+    "toeplitz_average",
+]
+
+_EPS = float(np.finfo(np.float64).eps)
+#: Safety factor on rounding estimates: a few orders of magnitude above the first-order
+#: forward-error bound, far below any structural (non-zero) entry of a well-posed model.
+_SAFETY = 1e3
+#: Largest beam of alignment hypotheses kept before the alignment is declared non-unique.
+_MAX_BEAM = 256
+#: Largest signed-permutation group enumerated (2^q q! for q = 5 is 3840).
+_MAX_LABELS = 5
+
+
+class ExactSpectrumError(ValueError):
+    """Malformed input to the exact-spectrum attack (shapes, non-finite data)."""
+
+
+@dataclass(frozen=True)
+class _Hypothesis:
+    """One consistent alignment: row signed permutations S_k, column ones T_j, Markov h(1..k)."""
+
+    S: tuple[Array, ...]
+    T: tuple[Array, ...]
+    h: tuple[Array, ...]
+    residual: float
+
+
+def signed_permutations(q: int) -> Array:
+    """All ``2^q q!`` signed permutation matrices of size ``q``, shape ``(2^q q!, q, q)``."""
+    perms = np.array(list(itertools.permutations(range(q))), dtype=np.int64)
+    signs = np.array(list(itertools.product((1.0, -1.0), repeat=q)))
+    eye = np.eye(q)
+    P = eye[perms]  # (q!, q, q): row i is e_{perm[i]}
+    out = signs[None, :, :, None] * P[:, None, :, :]
+    return out.reshape(-1, q, q)
+
+
+def pair_rows(rows: Array, e_tilde: Array | None = None, *, rtol: float,
+              e_tol: float = 0.0) -> NDArray[np.intp]:
+    """Pair each row with its negative: returns ``(k/2, 2)`` indices with ``rows[a] ≈ −rows[b]``.
+
+    Rows of G = col(I, −I, 𝓖, −𝓖) (eq:constraint_all_block_matrices) come in ``±`` pairs and
+    so do those of P G R. Candidates are rows with ``‖g_a + g_b‖ ≤ rtol·‖g_a‖`` (absolute
+    distance, not direction: rows may be parallel, e.g. ``h(1)R₀`` and ``R₀`` when m = 1).
+    A row can have several exact candidates when an output row coincides with an input row
+    (``CB`` with a unit row, e.g. ``C = I``, ``B = I``); then the true partner is the one
+    whose bound sum ``ẽ_a + ẽ_b`` (a bound width) is constant across the instances
+    ``e_tilde`` (shape ``(k, I)``) within ``e_tol``. Raises ``AttackRefused``
+    ("rows_paired") if the rows do not form unique ``±`` pairs.
+    """
+    k = rows.shape[0]
+    if k % 2:
+        raise AttackRefused("rows_paired", f"odd number of rows ({k}): constraints must come in ± pairs")
+    norms = np.linalg.norm(rows, axis=1)
+    if np.any(norms == 0.0):
+        raise AttackRefused("rows_paired", "a constraint row is zero")
+    # Screen with the Gram matrix (its cancellation error is ~eps·‖g‖², far below the 1e-6
+    # screen), then confirm candidates by the exact mismatch.
+    sq = norms**2
+    dist = (sq[:, None] + sq[None, :] + 2.0 * (rows @ rows.T)) / np.maximum(sq[:, None], sq[None, :])
+    np.fill_diagonal(dist, np.inf)
+    partner = np.full(k, -1, dtype=np.intp)
+    for a in range(k):
+        cand = np.flatnonzero(dist[a] <= 1e-6)
+        cand = cand[np.linalg.norm(rows[cand] + rows[a], axis=1) <= rtol * norms[a]]
+        if cand.size > 1 and e_tilde is not None and e_tilde.shape[1] > 1:
+            sums = e_tilde[cand] + e_tilde[a]
+            cand = cand[np.ptp(sums, axis=1) <= e_tol]
+        if cand.size != 1:
+            raise AttackRefused(
+                "rows_paired",
+                f"a constraint row has {cand.size} candidate negatives (expected exactly one)")
+        partner[a] = cand[0]
+    idx = np.arange(k)
+    if not np.array_equal(partner[partner], idx):
+        raise AttackRefused("rows_paired", "the ± row matching is not mutual")
+    first = idx < partner
+    return np.column_stack([idx[first], partner[first]])
+
+
+def _bound_rounding(e_tilde: Array) -> float:
+    """Rounding scale of the bounds ``ẽ`` (shape ``(c, I)``).
+
+    Each ``ẽ`` entry is a sum of at most ``c`` terms (``W + O x − G r``) of magnitude below
+    the data's scale ``max|ẽ|`` (up to cancellation); its rounding is at most about
+    ``c·eps·scale`` and a difference of two instances doubles it; ``_SAFETY`` covers the
+    constant. Genuine variations (``𝓞(x_i − x_j)``) of a non-decayed row are far above it.
+    """
+    c = e_tilde.shape[0]
+    return _SAFETY * c * _EPS * max(float(np.abs(e_tilde).max()), float(np.finfo(float).tiny))
+
+
+def _clusters(values: Array, tol: float) -> NDArray[np.intp]:
+    """Label 1-D values by clusters whose sorted neighbours differ by at most ``tol``."""
+    order = np.argsort(values, kind="stable")
+    breaks = np.concatenate([[0], (np.diff(values[order]) > tol).astype(np.intp)])
+    labels = np.empty(values.size, dtype=np.intp)
+    labels[order] = np.cumsum(breaks)
+    return labels
+
+
+def separate_rows(e_tilde: Array, pairs: NDArray[np.intp], N: int, m: int) -> tuple[NDArray[np.bool_], dict]:
+    """Step 1: which ``±`` row pairs of G̃ are input constraints (``±R``).
+
+    ``e_tilde`` has shape ``(c, I)`` (one column per instance), ``pairs`` ``(N(m+p), 2)``.
+    Input rows of eq:gen_trans_param have ``ẽ = P(W − G r)`` (their O-rows are zero), so
+    their variation across instances is rounding; output rows vary by ``±𝓞(x_i − x_1)``.
+    If exactly ``Nm`` pairs are flat they are the input pairs. A fast-decaying model makes
+    late output rows flat too (``C A^k`` below the rounding of ``ẽ``); then the bound width
+    ``ẽ_a + ẽ_b`` (``u_max − u_min`` of one input, or ``y_max − y_min`` of one output,
+    repeated at every time) sorts pairs into classes, and the flat pairs of classes with no
+    varying pair are the inputs (this needs the input widths to differ from the output
+    widths). Returns (mask over pairs: input, diagnostics); raises ``AttackRefused``
+    ("rows_separable") if neither rule gives ``Nm`` input pairs.
+    """
+    if e_tilde.shape[1] < 2:
+        raise AttackRefused("rows_separable", "a single instance: no bound variation to separate rows")
+    variation = np.abs(e_tilde[:, 1:] - e_tilde[:, :1]).max(axis=1)
+    scale = float(np.abs(e_tilde).max())
+    threshold = _bound_rounding(e_tilde)
+    flat = variation[pairs].max(axis=1) <= threshold
+    diag: dict[str, object] = {"variation_threshold_rel": threshold / max(scale, np.finfo(float).tiny),
+                               "flat_pairs": int(flat.sum()), "separated_by": "bound_variation"}
+    n_in = N * m
+    if flat.sum() < n_in:
+        raise AttackRefused("rows_separable",
+                            f"{int(flat.sum())} constant-bound row pairs, fewer than {n_in}")
+    if flat.sum() == n_in:
+        return flat, diag
+    width = e_tilde[pairs[:, 0]].mean(axis=1) + e_tilde[pairs[:, 1]].mean(axis=1)
+    labels = _clusters(width, 2.0 * threshold)
+    output_class = np.zeros(labels.max() + 1, dtype=bool)
+    output_class[labels[~flat]] = True
+    is_input = flat & ~output_class[labels]
+    diag["separated_by"] = "bound_width"
+    if is_input.sum() != n_in or np.any(np.bincount(labels) % N):
+        raise AttackRefused(
+            "rows_separable",
+            f"{int(flat.sum())} constant-bound row pairs for {n_in} input pairs, and the bound widths do not "
+            "tell inputs from late outputs (instances too few or too similar, fast decay, equal widths)")
+    return is_input, diag
+
+
+def time_order(support: NDArray[np.bool_], N: int, m: int,
+               p: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Step 3a: order rows (outputs y_1 … y_N) and columns (inputs u_0 … u_{N−1}) in time.
+
+    ``support`` (shape ``(Np, Nm)``) is the numerical non-zero pattern of 𝓖 up to row and
+    column permutations. In 𝓖 (eq:constraint_all_block_matrices) the rows of time ``t``
+    touch only columns of times ``< t``; once earlier columns are removed they touch only
+    the ``m`` columns of time ``t−1`` (through h(1) = CB), while every later row also touches
+    ``h(2)`` entries. Peeling the ``p`` rows of smallest remaining support, whose union is
+    the ``m`` columns of the previous time, orders both. Returns ``(row_time, col_time)``
+    with row times in ``1 … N`` and column times in ``0 … N−1``. Raises ``AttackRefused``
+    ("time_order") when there is no strict support gap or the union is not ``m`` columns,
+    i.e. when structural zeros of ``h(1)``/``h(2)`` hide the order.
+    """
+    n_rows, n_cols = support.shape
+    row_time = np.full(n_rows, -1, dtype=np.intp)
+    col_time = np.full(n_cols, -1, dtype=np.intp)
+    rows_left = np.arange(n_rows)
+    cols_left = np.arange(n_cols)
+    for t in range(1, N + 1):
+        sub = support[np.ix_(rows_left, cols_left)]
+        counts = sub.sum(axis=1)
+        order = np.argsort(counts, kind="stable")
+        if rows_left.size > p and counts[order[p - 1]] >= counts[order[p]]:
+            raise AttackRefused(
+                "time_order",
+                f"no strict support gap at output time {t} (structural zeros in h(1) = CB or h(2))")
+        chosen = order[:p]
+        union = sub[chosen].any(axis=0)
+        if int(union.sum()) != m:
+            raise AttackRefused(
+                "time_order",
+                f"rows of output time {t} reach {int(union.sum())} input columns, expected {m} "
+                "(a zero row or column in h(1) = CB)")
+        row_time[rows_left[chosen]] = t
+        col_time[cols_left[union]] = t - 1
+        keep = np.ones(rows_left.size, dtype=bool)
+        keep[chosen] = False
+        rows_left = rows_left[keep]
+        cols_left = cols_left[~union]
+    return row_time, col_time
+
+
+def _blocks(M: Array, row_time: NDArray[np.intp], col_time: NDArray[np.intp], N: int) -> Array:
+    """Blocks ``Mb[k−1, j] = M[rows of time k, cols of time j]``, shape ``(N, N, p, m)``."""
+    rows = np.argsort(row_time, kind="stable")
+    cols = np.argsort(col_time, kind="stable")
+    Ms = M[np.ix_(rows, cols)]
+    p = Ms.shape[0] // N
+    m = Ms.shape[1] // N
+    return Ms.reshape(N, p, N, m).transpose(0, 2, 1, 3)
+
+
+def align_block_toeplitz(Mb: Array, tol: float) -> list[_Hypothesis]:
+    """Step 3b: fix the signed permutations of each time step by the block-Toeplitz structure.
+
+    ``Mb`` (shape ``(N, N, p, m)``) holds ``Mb[k−1, j] = S_k h(k−j) T_j`` for ``k > j``
+    (S_k, T_j unknown signed permutations of outputs at time k and inputs at time j).
+    Fix ``S_1 = T_0 = I`` (this defines the labels) and, for ``k = 2 … N``, keep every pair
+    (S_k, T_{k−1}) with ``S_kᵀ Mb[k−1, j] T_jᵀ = h(k−j)`` for ``j = 1 … k−1`` within ``tol``
+    per entry; ``h(k) = S_kᵀ Mb[k−1, 0]``. The global sign symmetry
+    ``(S_k, T_j) ↦ ((−1)^{k−1} S_k, (−1)^j T_j)`` is quotiented out at k = 2. Structural
+    zeros in h(1) only widen the beam; later blocks prune it. Returns the surviving
+    hypotheses; raises ``AttackRefused`` ("block_toeplitz_alignment" if none survives,
+    "alignment_unique" if the beam exceeds its cap).
+    """
+    N, _, p, m = Mb.shape
+    if max(p, m) > _MAX_LABELS:
+        raise AttackRefused("m, p <= 5", f"label alignment enumerates signed permutations; m={m}, p={p}")
+    Sp = signed_permutations(p)
+    Tm = signed_permutations(m)
+    beam = [_Hypothesis(S=(np.eye(p),), T=(np.eye(m),), h=(Mb[0, 0].copy(),), residual=0.0)]
+    for k in range(2, N + 1):
+        new: list[_Hypothesis] = []
+        for hyp in beam:
+            h = hyp.h
+            # Constraints on S_k alone: blocks j = 1 … k−2 (T_j known), target h(k−j).
+            if k > 2:
+                U = np.stack([Mb[k - 1, j] @ hyp.T[j].T for j in range(1, k - 1)])  # (k−2, p, m)
+                target = np.stack([h[k - j - 1] for j in range(1, k - 1)])
+                cand = np.einsum("sqp,jqm->sjpm", Sp, U)  # Sᵀ U for every S
+                errS = np.abs(cand - target[None]).reshape(len(Sp), -1).max(axis=1)
+            else:
+                errS = np.zeros(len(Sp))
+            for si in np.flatnonzero(errS <= tol):
+                S = Sp[si]
+                V = S.T @ Mb[k - 1, k - 1]  # = h(1) T_{k−1}
+                errT = np.abs(np.einsum("qm,tlm->tql", V, Tm) - h[0][None]).reshape(len(Tm), -1).max(axis=1)
+                for ti in np.flatnonzero(errT <= tol):
+                    T = Tm[ti]
+                    new.append(_Hypothesis(
+                        S=(*hyp.S, S), T=(*hyp.T, T), h=(*h, S.T @ Mb[k - 1, 0]),
+                        residual=max(hyp.residual, float(errS[si]), float(errT[ti]))))
+        if k == 2:
+            new = _quotient_global_sign(new)
+        if not new:
+            raise AttackRefused(
+                "block_toeplitz_alignment",
+                f"no signed relabelling of output time {k} matches the block-Toeplitz structure")
+        if len(new) > _MAX_BEAM:
+            raise AttackRefused(
+                "alignment_unique",
+                f"more than {_MAX_BEAM} consistent relabellings at output time {k} "
+                "(decoupled or symmetric model)")
+        beam = new
+    return beam
+
+
+def toeplitz_average(Mb: Array, S: Sequence[Array], T: Sequence[Array]) -> Array:
+    """Least-squares Markov parameters given the alignment: ``h(d)`` = mean of its copies.
+
+    Every ``h(d)`` appears in the ``N−d+1`` blocks ``S_kᵀ Mb[k−1, k−d] T_{k−d}ᵀ`` of the
+    aligned block-Toeplitz 𝓖 (eq:constraint_all_block_matrices); with independent rounding
+    their mean is the least-squares estimate. Returns shape ``(N, p, m)``.
+    """
+    N = Mb.shape[0]
+    St = np.stack(S).transpose(0, 2, 1)  # S_kᵀ, index k−1
+    Tt = np.stack(T).transpose(0, 2, 1)  # T_jᵀ, index j
+    k = np.arange(N)[:, None]  # k−1
+    j = np.arange(N)[None, :]
+    aligned = np.einsum("kpq,kjqr,jrm->kjpm", St, Mb, Tt)
+    d = k - j  # = (k−1) − j ∈ {0 … N−1} ↔ h(d+1)
+    out = np.zeros((N, *Mb.shape[2:]))
+    for lag in range(N):
+        out[lag] = aligned[d == lag].mean(axis=0)
+    return out
+
+
+def _quotient_global_sign(hyps: list[_Hypothesis]) -> list[_Hypothesis]:
+    """Keep one of each pair (S_2, T_1) ~ (−S_2, −T_1) (the (−1)^{k−1} symmetry of h)."""
+    kept: list[_Hypothesis] = []
+    for hyp in hyps:
+        if not any(np.array_equal(hyp.S[1], -o.S[1]) and np.array_equal(hyp.T[1], -o.T[1]) for o in kept):
+            kept.append(hyp)
+    return kept
+
+
+def _as_instances(e_tilde_list: Sequence[object], c: int) -> Array:
+    """Stack one bound vector ``ẽ_i`` (c,) per instance into ``(c, I)``, checking sizes."""
+    cols = []
+    for i, e in enumerate(e_tilde_list):
+        v = np.asarray(e, dtype=np.float64).reshape(-1)
+        if v.size != c:
+            raise ExactSpectrumError(f"instance {i}: bound vector has {v.size} entries, G̃ has {c} rows")
+        cols.append(v)
+    if not cols:
+        raise ExactSpectrumError("no instances given")
+    E = np.column_stack(cols)
+    if not np.all(np.isfinite(E)):
+        raise ExactSpectrumError("bound vectors contain non-finite entries")
+    return E
+
+
+def _fixed_structure(G_tilde: object) -> Array:
+    """One G̃ from a matrix or a list of per-instance matrices (which must be identical)."""
+    if isinstance(G_tilde, (list, tuple)):
+        mats = [np.asarray(g, dtype=np.float64) for g in G_tilde]
+        if not mats:
+            raise ExactSpectrumError("no constraint matrix given")
+        G0 = mats[0]
+        for g in mats[1:]:
+            if g.shape != G0.shape or not np.array_equal(g, G0):
+                raise AttackRefused("fixed_key",
+                                    "the constraint matrix changes between instances (key changed)")
+    else:
+        G0 = np.asarray(G_tilde, dtype=np.float64)
+    if G0.ndim != 2:
+        raise ExactSpectrumError(f"G̃ must be a matrix, got shape {G0.shape}")
+    if not np.all(np.isfinite(G0)):
+        raise ExactSpectrumError("G̃ contains non-finite entries")
+    return G0
+
+
+def _dimensions(shape: tuple[int, int], N: int, m: int | None, p: int | None) -> tuple[int, int]:
+    """m, p from the box structure: G̃ has 2N(m+p) rows and Nm columns."""
+    c, cols = shape
+    if N < 1:
+        raise ExactSpectrumError(f"horizon N must be >= 1, got {N}")
+    if cols % N:
+        raise ExactSpectrumError(f"G̃ has {cols} columns, not a multiple of N = {N}")
+    m_ = cols // N
+    if m is not None and m != m_:
+        raise ExactSpectrumError(f"m = {m} does not match G̃ with {cols} columns and N = {N}")
+    if c % (2 * N):
+        raise ExactSpectrumError(f"G̃ has {c} rows, not 2N(m+p) for N = {N}")
+    p_ = c // (2 * N) - m_
+    if p is not None and p != p_:
+        raise ExactSpectrumError(f"p = {p} does not match G̃ with {c} rows (2N(m+p))")
+    if m_ < 1 or p_ < 1:
+        raise ExactSpectrumError(f"box structure gives m = {m_}, p = {p_}; both must be >= 1")
+    return m_, p_
+
+
+def _relabel(hyp: _Hypothesis, R_hat: Array, E: Array, in_pairs: NDArray[np.intp],
+             out_pairs: NDArray[np.intp], row_time: NDArray[np.intp], col_time: NDArray[np.intp],
+             N: int) -> tuple[Array, Array, Array]:
+    """Key and bound widths in the recovered labels.
+
+    Column ``c`` of M (= input pair ``c``, row ``c`` of R̂) at time ``j`` is label
+    ``argmaxᵢ |T_j[i, pos]|``; the relabelling ``L_c`` maps M's columns to (time, label) so
+    that ``M L_c`` is the aligned 𝓖 and ``key_R = L_cᵀ R̂`` is R up to ``I_N ⊗ S_u``.
+    Widths: ``ẽ_a + ẽ_b`` of a pair is ``u_max − u_min`` (input) or ``y_max − y_min`` (output).
+    Returns ``(key_R (Nm, Nm), u_range (m,), y_range (p,))``.
+    """
+    m = hyp.T[0].shape[0]
+    p = hyp.S[0].shape[0]
+    cols_sorted = np.argsort(col_time, kind="stable").reshape(N, m)
+    rows_sorted = np.argsort(row_time, kind="stable").reshape(N, p)
+    Lc = np.zeros((N * m, N * m))
+    u_range, y_range = np.zeros(m), np.zeros(p)
+    e_mean = E.mean(axis=1)
+    width_in = e_mean[in_pairs[:, 0]] + e_mean[in_pairs[:, 1]]
+    width_out = e_mean[out_pairs[:, 0]] + e_mean[out_pairs[:, 1]]
+    for j in range(N):
+        Lc[np.ix_(cols_sorted[j], np.arange(j * m, (j + 1) * m))] = hyp.T[j].T
+        u_range[np.abs(hyp.T[j]).argmax(axis=0)] = width_in[cols_sorted[j]]
+        y_range[np.abs(hyp.S[j]).argmax(axis=1)] = width_out[rows_sorted[j]]
+    return Lc.T @ R_hat, u_range, y_range
+
+
+def _eigs_match(a: Array, b: Array) -> float:
+    """Largest relative distance between two spectra after optimal matching."""
+    cost = np.abs(a[:, None] - b[None, :]) / np.maximum(np.abs(a)[:, None], np.finfo(float).tiny)
+    r, c = linear_sum_assignment(cost)
+    return float(cost[r, c].max())
+
+
+def _realise(markov: Array, n: int | None, split: float) -> tuple[HoKalmanResult, str]:
+    """Ho–Kalman (Lemma 1, lem:G_known) on ``markov`` (K, p, m); returns it and the condition used.
+
+    With ``n`` known and ``K ≥ 2n+1`` this is Lemma 1 ("N >= 2n+1"). Below that horizon a
+    MIMO Hankel matrix can still have rank ``n`` (block rows·p ≥ n, block columns·m ≥ n):
+    the realisation is accepted ("hankel_rank == n") when the singular-value gap picks the
+    known order and the shift equation holds (relative residual ≤ ``split``). With ``n``
+    unknown the gap order must be identifiable (strictly below the Hankel size).
+    """
+    K = markov.shape[0]
+    if n is not None and K >= 2 * n + 1:
+        return ho_kalman(markov, n), "N >= 2n+1"
+    hk = ho_kalman(markov, None)
+    if n is None:
+        if not hk.order_identifiable:
+            raise AttackRefused("N >= 2n+1", "the Hankel matrix is full rank: the order is not identifiable")
+        return hk, "hankel_order_identifiable"
+    if hk.n != n or hk.shift_residual > split:
+        raise AttackRefused(
+            "N >= 2n+1",
+            f"horizon {K} < 2n+1 = {2 * n + 1} and the Hankel matrix does not show order {n}")
+    return hk, "hankel_rank == n"
+
+
+def exact_spectrum_attack(
+    G_tilde: object,
+    e_tilde_list: Sequence[object],
+    *,
+    m: int | None = None,
+    p: int | None = None,
+    N: int,
+    n: int | None = None,
+    sign_reference: object = None,
+    H_tilde: object = None,
+) -> AttackResult:
+    """Recover spec(A) (up to a global sign) from ``(G̃, ẽ_1 … ẽ_I)`` of eq:gen_trans_param.
+
+    ``G_tilde``: ``(2N(m+p), Nm)`` or a list of per-instance copies (a fixed key is required);
+    ``e_tilde_list``: one ``(2N(m+p),)`` bound vector per instance (Assum: multiple_MPC).
+    ``m``, ``p`` follow from the box structure if omitted; ``n`` (the state order) is passed
+    to Ho–Kalman (Lemma 1, lem:G_known: ``N ≥ 2n+1``), otherwise chosen from the Hankel gap.
+    ``sign_reference``: optional spectrum (e.g. from the Theorem 6 attack,
+    thrm:iden_R_r_P_with_F) used to resolve the global sign; otherwise it is reported as
+    ambiguous.
+
+    Estimates: ``eigenvalues`` (n,), ``eigenvalues_flipped`` (= −eigenvalues, equally
+    consistent), ``markov`` (N, p, m) in the recovered labels, ``A``, ``B``, ``C`` (a
+    realisation up to similarity), ``key_R`` (the key R up to ``I_N ⊗ S_u``, S_u a signed
+    permutation, and the global sign), ``G`` (``G̃ key_R⁻¹ = P G (I_N ⊗ S_u)``: the plain
+    constraint matrix, rows still permuted), ``u_range`` (m,) and ``y_range`` (p,) (the bound
+    widths ``u_max − u_min``, ``y_max − y_min``, labels as recovered) and, if ``H_tilde``
+    (``R̃ᵀHR``, shape ``(Nm, Nm)``) is given, ``H`` (the plain Hessian of eq:LQ_merged up to
+    the same relabelling): the transformation is removed, and Theorem 3 (thrm:GWOx0HFx0)
+    applies as without it once the offset r is handled.
+    Raises ``AttackRefused`` naming the failed condition; ``ExactSpectrumError`` for malformed
+    input.
+    """
+    if n is not None and n < 1:
+        raise ExactSpectrumError(f"state order n must be >= 1, got {n}")
+    G0 = _fixed_structure(G_tilde)
+    m_, p_ = _dimensions(G0.shape, N, m, p)
+    E = _as_instances(e_tilde_list, G0.shape[0])
+    pre: dict[str, bool] = {}
+    diag: dict[str, object] = {"instances": E.shape[1], "N": N, "m": m_, "p": p_}
+
+    # Step 1: ± pairs, then input pairs (constant bounds) vs output pairs.
+    scale_G = float(np.abs(G0).max())
+    # Negating a row of G before multiplying by R is exact in floating point, so true pairs
+    # match to the rounding of a length-Nm dot product; _SAFETY·Nm·eps bounds it generously.
+    pairs = pair_rows(G0, E, rtol=_SAFETY * G0.shape[1] * _EPS, e_tol=_bound_rounding(E))
+    pre["rows_paired"] = True
+    is_input, sep = separate_rows(E, pairs, N, m_)
+    pre["rows_separable"] = True
+    diag.update(sep)
+    in_pairs, out_pairs = pairs[is_input], pairs[~is_input]
+
+    # Step 2: R̂ = DΠR from one row of each input pair; M = 𝓖 up to signed permutations.
+    R_hat = G0[in_pairs[:, 0]]
+    Y_tilde = G0[out_pairs[:, 0]]
+    cond = float(np.linalg.cond(R_hat))
+    if not np.isfinite(cond) or cond * _EPS * _SAFETY >= 1.0:
+        raise AttackRefused("key_invertible", "the input rows of G̃ are numerically singular")
+    pre["key_invertible"] = True
+    M = np.linalg.solve(R_hat.T, Y_tilde.T).T  # Ỹ R̂⁻¹
+    normM = float(np.linalg.norm(M, 2))
+    # Forward error of the solve: ‖δM‖ ≲ κ(R̂)·eps·‖M‖ (per entry at most that), times safety.
+    tol_M = _SAFETY * cond * _EPS * max(normM, np.finfo(float).tiny)
+    diag.update({"key_condition": cond, "entry_tolerance_rel": tol_M / max(normM, np.finfo(float).tiny),
+                 "scale_G": scale_G})
+
+    # Step 3: time order from the zero pattern, then the block-Toeplitz alignment.
+    support = np.abs(M) > tol_M
+    row_time, col_time = time_order(support, N, m_, p_)
+    pre["time_order"] = True
+    Mb = _blocks(M, row_time, col_time, N)
+    upper = np.triu(np.ones((N, N), dtype=bool), k=1)  # blocks (k−1, j), j ≥ k: structural zeros
+    zero_resid = float(np.abs(Mb[upper]).max()) if upper.any() else 0.0
+    if zero_resid > tol_M:
+        raise AttackRefused("block_lower_triangular", "entries above the block diagonal are not zero")
+    beam = align_block_toeplitz(Mb, tol_M)
+    pre["block_toeplitz_alignment"] = True
+    diag["alignment_hypotheses"] = len(beam)
+    diag["alignment_residual_rel"] = min(h.residual for h in beam) / max(normM, np.finfo(float).tiny)
+
+    # Step 4: Ho–Kalman per surviving hypothesis; all must give the same spectrum up to sign.
+    # Exact-data quantities (shift residual, spectral differences) sit at the rounding level
+    # tol_rel ≈ κ·eps; structural ones are O(1). Their geometric middle √tol_rel separates them.
+    tol_rel = tol_M / max(normM, np.finfo(float).tiny)
+    split = float(np.sqrt(tol_rel))
+    realisations = []
+    for hyp in beam[:8]:
+        markov = toeplitz_average(Mb, hyp.S, hyp.T)
+        hk, condition = _realise(markov, n, split)
+        realisations.append((hyp, markov, hk))
+    hyp, markov, hk = realisations[0]
+    pre[condition] = True
+    eig = np.linalg.eigvals(hk.A)
+    for _, _, other in realisations[1:]:
+        e2 = np.linalg.eigvals(other.A)
+        if e2.size != eig.size or min(_eigs_match(eig, e2), _eigs_match(eig, -e2)) > split:
+            raise AttackRefused("alignment_unique", "consistent relabellings give different spectra "
+                                "(decoupled channels: a sign per channel is not identifiable)")
+    pre["alignment_unique"] = True
+
+    sign_resolved = False
+    if sign_reference is not None:
+        ref = np.asarray(sign_reference, dtype=np.complex128).reshape(-1)
+        if ref.size == eig.size and _eigs_match(ref, -eig) < _eigs_match(ref, eig):
+            eig = -eig
+            markov = markov * ((-1.0) ** np.arange(N))[:, None, None]
+            hk, _ = _realise(markov, hk.n, split)
+        sign_resolved = ref.size == eig.size
+    diag.update({"order": hk.n, "hankel_gap": hk.gap, "hankel_shift_residual": hk.shift_residual,
+                 "global_sign_resolved": sign_resolved, "structural_zero_residual_rel":
+                 zero_resid / max(normM, np.finfo(float).tiny)})
+
+    key_R, u_range, y_range = _relabel(hyp, R_hat, E, in_pairs, out_pairs, row_time, col_time, N)
+    estimates: dict[str, Any] = {
+        "eigenvalues": eig, "eigenvalues_flipped": -eig, "markov": markov, "A": hk.A, "B": hk.B, "C": hk.C,
+        "key_R": key_R, "G": np.linalg.solve(key_R.T, G0.T).T, "u_range": u_range, "y_range": y_range}
+    if H_tilde is not None:
+        Ht = np.asarray(H_tilde, dtype=np.float64)
+        if Ht.shape != (N * m_, N * m_):
+            raise ExactSpectrumError(f"H̃ must have shape {(N * m_, N * m_)}, got {Ht.shape}")
+        K_inv = np.linalg.inv(key_R)
+        estimates["H"] = K_inv.T @ Ht @ K_inv
+    return AttackResult(
+        name="exact_spectrum",
+        estimates=estimates,
+        diagnostics=diag,
+        preconditions=pre,
+    )
+
+
+def _excited_trajectory(model: Any, steps: int, rng: np.random.Generator) -> Array:
+    """States ``x_0 … x_{steps−1}`` of ``x⁺ = A x + B u`` from ``model.x0`` with ``u`` uniform in the bounds."""
+    lo = np.where(np.isfinite(model.u_min), model.u_min, -1.0)
+    hi = np.where(np.isfinite(model.u_max), model.u_max, 1.0)
+    X = np.empty((steps, model.n))
+    x = np.asarray(model.x0, dtype=np.float64)
+    for k in range(steps):
+        X[k] = x
+        x = model.A @ x + model.B @ rng.uniform(lo, hi)
+    return X
+
+
+def rekey_study(model: Any, N: int, periods: Sequence[int] = (1, 2, 5, 10, 50), *, steps: int = 100,
+                seed: int | None = None, states: object = None,
+                distribution: str = "paper") -> list[dict[str, Any]]:
+    """Experiment of the remark "Time-varying transformation": the attack per key epoch.
+
+    For each rekey period ``K`` the proxy's ``affine_permuted`` mechanism (a fresh
+    ``(R, r, P)`` every ``K`` instances) is fed ``states`` (``(steps, n)``; default: the
+    model excited by inputs uniform in its bounds from ``model.x0``); the attack runs on
+    every epoch's ``(G̃, ẽ_i)``. Returns one summary per period: ``period``, ``epochs``,
+    ``broken`` (epochs whose spectrum was recovered), ``max_eig_rel_error`` over them
+    (ground truth from ``model.A``, an evaluation quantity outside the cloud's view) and
+    ``refusals`` (failed condition → count). ``seed`` makes keys and excitation
+    reproducible; ``None`` draws them from OS entropy.
+    """
+    from mpc_privacy_plant.mechanisms import make_mechanism
+
+    rng = np.random.default_rng(seed)
+    X = _excited_trajectory(model, steps, rng) if states is None else np.asarray(states, dtype=np.float64)
+    lam = np.linalg.eigvals(model.A)
+    out: list[dict[str, Any]] = []
+    for K in periods:
+        mech = make_mechanism("affine_permuted", model, N, distribution=distribution,
+                              seed=None if seed is None else int(rng.integers(2**31)), rekey_every=int(K))
+        epochs: dict[int, tuple[Array, list[Array]]] = {}
+        for k, x in enumerate(X):
+            inst = mech.instance(k, x)
+            epochs.setdefault(inst.epoch, (mech.structure().G, []))[1].append(inst.e)
+        broken, worst, refusals = 0, 0.0, Counter()
+        for G_t, es in epochs.values():
+            try:
+                res = exact_spectrum_attack(G_t, es, N=N, n=model.n)
+            except AttackRefused as exc:
+                refusals[exc.condition] += 1
+                continue
+            eig = res.estimates["eigenvalues"]
+            err = min(_eigs_match(lam, eig), _eigs_match(lam, -eig)) if eig.size == lam.size else np.inf
+            broken += 1
+            worst = max(worst, err)
+        out.append({"period": int(K), "epochs": len(epochs), "broken": broken,
+                    "max_eig_rel_error": worst if broken else None, "refusals": dict(refusals)})
+    return out

@@ -1,0 +1,395 @@
+"""Privacy mechanisms of the dense form (Sections 4 and 5 of the paper).
+
+The plain problem is eq:com_form_without_const,
+``min ½zᵀHz + x₀ᵀFz s.t. Gz ≤ W + Ox₀``. Each mechanism decides what the cloud sees:
+
+============================  ======================================================
+``plain`` / ``dense``         ``H``, ``G`` once; ``f = Fᵀx₀``, ``e = W + Ox₀`` per step (Thm 3)
+``dense_full``                ``H``, ``F``, ``G``, ``W``, ``O`` once; ``x₀`` per step (Thm 2)
+``permuted`` / ``dense_permuted``  ``H``, ``PG`` once; ``Fᵀx₀``, ``P(W + Ox₀)`` (Thm 4, 5)
+``affine``                    eq:gen_aff / eq:comp_trans: ``H̃ = RᵀHR``, ``G̃ = GR``,
+                              ``f̃ = Rᵀ(Fᵀx₀ + Hr)``, ``ẽ = W + Ox₀ − Gr`` (Prop 1)
+``affine_permuted``           eq:gen_trans_param: as ``affine`` with ``P`` on the rows (Thm 6)
+``affine_permuted_rekeyed``   Remark "Time-varying transformation": fresh ``(R, r, P)`` every
+                              ``rekey_every`` instances
+============================  ======================================================
+
+Variants for the attacks of Section 4: ``send_F=True`` sends ``F`` once and ``x₀`` per step
+instead of ``Fᵀx₀`` (Thm 4 "H and F known"); ``constrained=False`` drops the constraints
+(the "no a priori bounds" case of Section 4.3; the plain reference is then unconstrained too).
+
+Cloud-visible data are :class:`QPStructure` (once per key epoch) and :class:`QPInstance`
+(per step); they hold nothing else. The proxy maps the cloud's ``ζ*`` back with
+:meth:`DenseMechanism.recover`, which polishes on the plain problem (:mod:`.refine`).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mpc_privacy_cloud.dense_mpc import DenseMPC
+from mpc_privacy_plant.mechanisms.keys import (
+    DenseKey,
+    KeyGenerationError,
+    KeySpec,
+    key_spec,
+    make_rng,
+    random_invertible,
+    random_offset,
+    random_permutation,
+)
+from mpc_privacy_plant.mechanisms.refine import KKTPolisher, RefineResult
+
+Array = NDArray[np.float64]
+SendMode = Literal["f", "F", "full"]
+
+__all__ = [
+    "DENSE_VARIANTS",
+    "Conditioning",
+    "DenseMechanism",
+    "DenseMechanismError",
+    "DenseMechanismProtocol",
+    "QPInstance",
+    "QPStructure",
+    "Recovered",
+    "UnknownInstanceError",
+    "cloud_qp_data",
+    "relative_error",
+]
+
+log = logging.getLogger(__name__)
+
+#: How many past key epochs (and issued instances) the proxy keeps for late answers.
+KEEP_EPOCHS = 4
+KEEP_INSTANCES = 64
+
+
+class DenseMechanismError(ValueError):
+    """Bad use of a dense mechanism (shapes, options); messages never contain key values."""
+
+
+class UnknownInstanceError(DenseMechanismError, KeyError):
+    """``recover`` for an instance that was never issued or whose epoch has been forgotten."""
+
+
+@dataclass(frozen=True)
+class QPStructure:
+    """What the cloud receives once per key epoch.
+
+    ``H`` ``(nv, nv)``, ``G`` ``(c, nv)`` (``c = 0`` without constraints). ``F`` ``(n, nv)`` is
+    present only when the mechanism sends ``F`` (``dense_full``, ``send_F=True``); ``W`` ``(c,)``
+    and ``O`` ``(c, n)`` only for ``dense_full``.
+    """
+
+    mechanism: str
+    epoch: int
+    H: Array
+    G: Array
+    F: Array | None = None
+    W: Array | None = None
+    O: Array | None = None
+
+    @property
+    def n_variables(self) -> int:
+        """Number of decision variables ``nv``."""
+        return int(self.H.shape[0])
+
+    @property
+    def n_constraints(self) -> int:
+        """Number of inequality rows ``c``."""
+        return int(self.G.shape[0])
+
+
+@dataclass(frozen=True)
+class QPInstance:
+    """What the cloud receives per MPC step ``index`` (key epoch ``epoch``).
+
+    Either ``f`` ``(nv,)`` (``f̃`` or ``Fᵀx₀``) or ``x0`` ``(n,)`` (when ``F`` was sent);
+    ``e`` ``(c,)`` is the right-hand side (``None`` for ``dense_full``, where the cloud forms
+    ``W + Ox₀`` itself).
+    """
+
+    index: int
+    epoch: int
+    f: Array | None = None
+    e: Array | None = None
+    x0: Array | None = None
+
+
+def cloud_qp_data(structure: QPStructure, instance: QPInstance) -> tuple[Array, Array, Array, Array]:
+    """The QP ``(H, q, G, b)`` the cloud solves, built from cloud-visible data only.
+
+    ``q = f`` or ``Fᵀx₀``; ``b = e`` or ``W + Ox₀`` (eq:LQ_merged / eq:comp_trans).
+    """
+    if structure.epoch != instance.epoch:
+        raise DenseMechanismError(
+            f"instance {instance.index} belongs to epoch {instance.epoch}, structure is epoch {structure.epoch}"
+        )
+    if instance.f is not None:
+        q = instance.f
+    elif structure.F is not None and instance.x0 is not None:
+        q = structure.F.T @ instance.x0
+    else:
+        raise DenseMechanismError("instance carries neither f nor x0 with a structure F")
+    if instance.e is not None:
+        b = instance.e
+    elif structure.W is not None and structure.O is not None and instance.x0 is not None:
+        b = structure.W + structure.O @ instance.x0
+    else:
+        raise DenseMechanismError("instance carries no right-hand side and the structure no (W, O)")
+    return structure.H, q, structure.G, b
+
+
+def relative_error(z: Array, z_ref: Array) -> float:
+    """``‖z − z_ref‖₂ / max(1, ‖z_ref‖₂)`` — the solution-error measure of the issue."""
+    z_ref = np.asarray(z_ref, dtype=np.float64)
+    return float(np.linalg.norm(np.asarray(z, dtype=np.float64) - z_ref) / max(1.0, np.linalg.norm(z_ref)))
+
+
+@dataclass(frozen=True)
+class Conditioning:
+    """Spectral condition numbers of the plain ``H`` and of the ``H̃`` the cloud sees."""
+
+    cond_H: float
+    cond_H_tilde: float
+
+
+@dataclass(frozen=True)
+class Recovered:
+    """The proxy's answer for one instance.
+
+    ``z`` ``(Nm,)`` the optimiser of the plain problem (polished when ``refine.refined``),
+    ``u0`` ``(m,)`` its first block, ``z_raw`` the unpolished ``Rζ* + r``, ``refine`` the
+    polish diagnostics (``None`` when polishing is off).
+    """
+
+    index: int
+    epoch: int
+    z: Array
+    u0: Array
+    z_raw: Array
+    refine: RefineResult | None = field(default=None)
+
+    @property
+    def fallback(self) -> bool:
+        """True when a polish was attempted but could not be certified."""
+        return self.refine is not None and not self.refine.refined
+
+
+class DenseMechanismProtocol(Protocol):
+    """The proxy-side interface every dense mechanism offers."""
+
+    name: str
+
+    def structure(self) -> QPStructure: ...
+    def instance(self, k: int, x_k: Array) -> QPInstance: ...
+    def recover(self, instance_index: int, zeta: Array) -> Recovered: ...
+    def rekey(self) -> QPStructure: ...
+
+
+@dataclass(frozen=True)
+class _Variant:
+    affine: bool
+    permute: bool
+    send: SendMode
+    rekey_default: int | None = None
+
+
+#: Flags of each dense mechanism name (see the module docstring).
+DENSE_VARIANTS: dict[str, _Variant] = {
+    "plain": _Variant(affine=False, permute=False, send="f"),
+    "dense": _Variant(affine=False, permute=False, send="f"),
+    "dense_full": _Variant(affine=False, permute=False, send="full"),
+    "permuted": _Variant(affine=False, permute=True, send="f"),
+    "dense_permuted": _Variant(affine=False, permute=True, send="f"),
+    "affine": _Variant(affine=True, permute=False, send="f"),
+    "affine_permuted": _Variant(affine=True, permute=True, send="f"),
+    "affine_permuted_rekeyed": _Variant(affine=True, permute=True, send="f", rekey_default=1),
+}
+
+
+@dataclass
+class _Epoch:
+    key: DenseKey
+    structure: QPStructure
+    RtFt: Array | None  # Rᵀ Fᵀ  (nv, n)
+    f0: Array | None  # Rᵀ H r  (nv,)
+    e0: Array  # P(W − G r)  (c,)
+    Oe: Array  # P O  (c, n)
+
+
+class DenseMechanism:
+    """A dense-form mechanism (one of :data:`DENSE_VARIANTS`) for a plain :class:`DenseMPC`.
+
+    Parameters: ``name``; ``mpc`` the plain problem (``model.dense(N)``); ``spec`` the key
+    distribution; ``seed`` (``None`` = OS entropy); ``rekey_every`` (renew the key every that
+    many instances; ``None`` = never, or the variant's default); ``send_F`` (send ``F`` and
+    ``x₀`` instead of ``Fᵀx₀``, for the non-affine variants); ``constrained`` (``False``: drop
+    all constraints); ``refine`` (polish answers on the plain problem).
+    """
+
+    def __init__(self, name: str, mpc: DenseMPC, *, spec: KeySpec | str = "paper", seed: int | None = None,
+                 rekey_every: int | None = None, send_F: bool = False, constrained: bool = True,
+                 refine: bool = True) -> None:
+        if name not in DENSE_VARIANTS:
+            raise DenseMechanismError(f"unknown dense mechanism {name!r}; known: {sorted(DENSE_VARIANTS)}")
+        variant = DENSE_VARIANTS[name]
+        send: SendMode = variant.send
+        if send_F:
+            if variant.affine:
+                raise DenseMechanismError(f"{name}: send_F applies to the non-affine mechanisms only")
+            if send == "f":
+                send = "F"
+        if rekey_every is None:
+            rekey_every = variant.rekey_default
+        if rekey_every is not None and rekey_every < 1:
+            raise DenseMechanismError(f"rekey_every must be >= 1 or None, got {rekey_every}")
+        self.name = name
+        self.variant = variant
+        self.send: SendMode = send
+        self.rekey_every = rekey_every
+        self.spec = key_spec(spec) if isinstance(spec, str) else spec
+        self._rng = make_rng(seed)
+        self.N, self.n, self.m = mpc.N, mpc.n, mpc.m
+        self.H = mpc.H
+        self.F = mpc.F
+        if constrained:
+            self.G, self.W, self.O = mpc.G, mpc.W, mpc.O
+        else:
+            nv = mpc.H.shape[0]
+            self.G, self.W, self.O = np.zeros((0, nv)), np.zeros(0), np.zeros((0, mpc.n))
+        self.constrained = constrained
+        self._polisher = KKTPolisher(self.H, self.G) if refine else None
+        self._epochs: OrderedDict[int, _Epoch] = OrderedDict()
+        self._issued: OrderedDict[int, tuple[int, Array]] = OrderedDict()
+        self._digests: set[bytes] = set()
+        self._since_rekey = 0
+        self._next_epoch = 0
+        self.rekey_seconds: list[float] = []
+        self.rekey()
+
+    # -- keys -------------------------------------------------------------------------
+    def _draw_key(self, epoch: int) -> DenseKey:
+        nv, c = self.H.shape[0], self.G.shape[0]
+        for _ in range(16):
+            if self.variant.affine:
+                R = random_invertible(nv, self.spec, self._rng)
+                r = random_offset(nv, self.spec, self._rng)
+            else:
+                R, r = np.eye(nv), np.zeros(nv)
+            perm = random_permutation(c, self._rng) if self.variant.permute else None
+            key = DenseKey(epoch, R, r, perm)
+            digest = DenseKey(0, R, r, perm).digest()
+            if digest not in self._digests or not (self.variant.affine or (self.variant.permute and c > 1)):
+                self._digests.add(digest)
+                return key
+        raise KeyGenerationError("could not draw a key that differs from every earlier key")
+
+    def rekey(self) -> QPStructure:
+        """Start a new key epoch (a fresh ``(R, r, P)``); returns the new :class:`QPStructure`.
+
+        Computes ``H̃ = RᵀHR``, ``G̃ = PGR`` and the per-epoch parts of ``f̃`` and ``ẽ``
+        (eq:gen_trans_param). The previous epochs stay available for late answers.
+        """
+        import time
+
+        t0 = time.perf_counter()
+        epoch = self._next_epoch
+        self._next_epoch += 1
+        key = self._draw_key(epoch)
+        R, r, perm = key.R, key.r, key.perm
+        rows = perm if perm is not None else slice(None)
+        H_t = R.T @ self.H @ R
+        H_t = 0.5 * (H_t + H_t.T)
+        G_t = (self.G @ R)[rows]
+        e0 = (self.W - self.G @ r)[rows]
+        Oe = self.O[rows]
+        structure = QPStructure(
+            mechanism=self.name, epoch=epoch, H=H_t, G=G_t,
+            F=self.F if self.send in ("F", "full") else None,
+            W=self.W if self.send == "full" else None,
+            O=self.O if self.send == "full" else None,
+        )
+        RtFt = R.T @ self.F.T if self.send == "f" else None
+        f0 = R.T @ (self.H @ r) if self.send == "f" else None
+        self._epochs[epoch] = _Epoch(key, structure, RtFt, f0, e0, Oe)
+        while len(self._epochs) > KEEP_EPOCHS:
+            self._epochs.popitem(last=False)
+        self._since_rekey = 0
+        self.rekey_seconds.append(time.perf_counter() - t0)
+        log.debug("%s: key epoch %d started", self.name, epoch)
+        return structure
+
+    @property
+    def epoch(self) -> int:
+        """The current key epoch id."""
+        return next(reversed(self._epochs))
+
+    def structure(self) -> QPStructure:
+        """The current epoch's cloud-visible :class:`QPStructure`."""
+        return self._epochs[self.epoch].structure
+
+    # -- per step ---------------------------------------------------------------------
+    def instance(self, k: int, x_k: Array) -> QPInstance:
+        """Instance ``k`` for the state ``x_k`` ``(n,)``: rekeys first when the epoch is used up."""
+        x = np.asarray(x_k, dtype=np.float64).reshape(-1)
+        if x.size != self.n or not np.all(np.isfinite(x)):
+            raise DenseMechanismError(f"x_k must be a finite vector of size {self.n}, got size {x.size}")
+        if self.rekey_every is not None and self._since_rekey >= self.rekey_every:
+            self.rekey()
+        self._since_rekey += 1
+        ep = self._epochs[self.epoch]
+        self._issued[int(k)] = (ep.structure.epoch, x.copy())
+        while len(self._issued) > KEEP_INSTANCES:
+            self._issued.popitem(last=False)
+        if self.send == "full":
+            return QPInstance(index=int(k), epoch=ep.structure.epoch, x0=x.copy())
+        e = ep.e0 + ep.Oe @ x
+        if self.send == "F":
+            return QPInstance(index=int(k), epoch=ep.structure.epoch, e=e, x0=x.copy())
+        assert ep.RtFt is not None and ep.f0 is not None
+        return QPInstance(index=int(k), epoch=ep.structure.epoch, f=ep.RtFt @ x + ep.f0, e=e)
+
+    def plain_data(self, x_k: Array) -> tuple[Array, Array]:
+        """``(q, b) = (Fᵀx, W + Ox)`` of the plain problem (proxy-side reference)."""
+        x = np.asarray(x_k, dtype=np.float64).reshape(-1)
+        return self.F.T @ x, self.W + self.O @ x
+
+    def recover(self, instance_index: int, zeta: Array) -> Recovered:
+        """Map the cloud's ``ζ*`` ``(Nm,)`` of instance ``instance_index`` back: ``z = Rζ* + r``
+        (eq:zi_star_F), then polish on the plain problem when enabled."""
+        entry = self._issued.get(int(instance_index))
+        if entry is None:
+            raise UnknownInstanceError(f"instance {instance_index} was not issued (or is too old)")
+        epoch, x = entry
+        ep = self._epochs.get(epoch)
+        if ep is None:
+            raise UnknownInstanceError(f"the key epoch of instance {instance_index} has been discarded")
+        zeta = np.asarray(zeta, dtype=np.float64).reshape(-1)
+        if zeta.size != self.H.shape[0]:
+            raise DenseMechanismError(f"zeta must have {self.H.shape[0]} entries, got {zeta.size}")
+        z_raw = ep.key.R @ zeta + ep.key.r
+        ref: RefineResult | None = None
+        z = z_raw
+        if self._polisher is not None:
+            q, b = self.plain_data(x)
+            ref = self._polisher.polish(z_raw, q, b)
+            z = ref.z
+            if not ref.refined:
+                log.warning("%s: instance %d: polish fell back (%s)", self.name, instance_index, ref.reason)
+        return Recovered(index=int(instance_index), epoch=epoch, z=z, u0=z[: self.m].copy(),
+                         z_raw=z_raw, refine=ref)
+
+    def conditioning(self) -> Conditioning:
+        """Condition numbers of ``H`` and of the current ``H̃``."""
+        return Conditioning(float(np.linalg.cond(self.H)), float(np.linalg.cond(self.structure().H)))
+
+    def __repr__(self) -> str:
+        return (f"<DenseMechanism {self.name} N={self.N} epoch={self.epoch} "
+                f"distribution={self.spec.distribution} (key hidden)>")
