@@ -30,7 +30,7 @@ def _session(args: argparse.Namespace) -> int:
 
     config = SessionConfig(model_file=args.model, scenario=args.scenario, mechanism=args.mechanism,
                            horizon=args.horizon, steps=args.steps, seed=args.seed, rekey_every=args.rekey_every,
-                           key_distribution=args.keys, domain_id=args.domain_id)
+                           key_distribution=args.keys, domain_id=args.domain_id, cloud=not args.external_cloud)
     out = Path(args.out)
     if (out / "bag").exists():
         print(f"mpc-privacy: {out / 'bag'} exists; choose another --out", file=sys.stderr)
@@ -96,6 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=None, help="reproducible keys (default: OS entropy)")
     s.add_argument("--keys", default="paper", choices=("paper", "orthogonal"), help="key distribution")
     s.add_argument("--domain-id", type=int, default=None, help="DDS domain (default: a random one)")
+    s.add_argument("--external-cloud", action="store_true",
+                   help="do not start a cloud node: one runs elsewhere on the same domain")
     s.add_argument("--out", required=True)
     s.set_defaults(func=_session)
     a = sub.add_parser("analyze", help="run every applicable attack on a recorded session")

@@ -37,6 +37,7 @@ class SessionConfig:
     key_distribution: str = "paper"
     record: bool = True
     eavesdrop: bool = True
+    cloud: bool = True  # False: the cloud runs elsewhere (another process or host) on the same domain
     domain_id: int | None = None
     timeout: float = 600.0
     progress: bool = True
@@ -107,9 +108,9 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
                 drop_fraction=config.drop_fraction, drop_seed=config.drop_seed,
                 time_budget=config.cloud_time_budget))
 
-        cloud = make_cloud()
-        clouds = [cloud]
-        nodes += [plant, proxy, cloud]
+        cloud = make_cloud() if config.cloud else None
+        clouds = [cloud] if cloud is not None else []
+        nodes += [n for n in (plant, proxy, cloud) if n is not None]
         observers: dict[str, Any] = {"recorder": None, "eavesdropper": None}
 
         def join_observers() -> None:
@@ -229,7 +230,7 @@ def build_summary(config: SessionConfig, model: PlantModel, plant, proxy, clouds
         "rekeys": proxy.core.counters.rekeys,
         "faults": {
             "dropped_instances": sum(len(c.dropped) for c in clouds),
-            "cloud_restarts": len(clouds) - 1,
+            "cloud_restarts": max(0, len(clouds) - 1),
             "cloud_rejected_messages": sum(c.rejected for c in clouds),
             "plant_rejected_inputs": plant.log.rejected_inputs,
             "proxy_fallbacks": int(proxy.core.counters.decisions.get("fallback", 0)),
