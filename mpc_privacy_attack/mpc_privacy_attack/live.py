@@ -32,6 +32,9 @@ from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_
 Array = NDArray[np.float64]
 
 EXACT_SPECTRUM_INSTANCES = 3  # instances of one key epoch the exact-spectrum attack waits for
+#: Theorem 6 instances after which its (approximate) spectrum fixes the exact attack's global sign:
+#: its eigenvalue error is a few per cent, far below the distance 2|λ| between λ and −λ.
+SIGN_REFERENCE_INSTANCES = 20
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,7 @@ class _Epoch:
     instances: dict[int, dict[str, Any]] = field(default_factory=dict)
     order: list[int] = field(default_factory=list)
     exact_done: bool = False
+    sign_resolved: bool = False
     theorem6: Theorem6Stream | None = None
     theorem3: Theorem3Stream | None = None
     last_paired: int | None = None
@@ -174,7 +178,20 @@ class EavesdropperCore:
         except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
             self.refusals["theorem6"] = str(exc)
             return []
-        return [self._publish("theorem6", ep.structure["mechanism"], res, ep.theorem6.count, k)]
+        out = [self._publish("theorem6", ep.structure["mechanism"], res, ep.theorem6.count, k)]
+        if (ep.exact_done and not ep.sign_resolved and ep.theorem6.count >= SIGN_REFERENCE_INSTANCES
+                and "exact_spectrum" in self.latest):
+            # The exact attack leaves a global sign open; Theorem 6's approximate spectrum fixes it.
+            ep.sign_resolved = True
+            N, m, p = self.dimensions(ep.structure)
+            es = [ep.instances[i]["e"] for i in ep.order[:EXACT_SPECTRUM_INSTANCES]]
+            ref = res.estimates["eigenvalues"]
+            again = self._run("exact_spectrum", lambda: exact_spectrum_attack(
+                ep.structure["G"], es, m=m, p=p, N=N, n=self.n, sign_reference=ref))
+            if again is not None:
+                out.append(self._publish("exact_spectrum", ep.structure["mechanism"], again,
+                                         EXACT_SPECTRUM_INSTANCES, k, sign_ambiguous=False))
+        return out
 
     # -- helpers ----------------------------------------------------------------------
     def _run(self, name: str, attack) -> AttackResult | None:

@@ -36,6 +36,7 @@ from .dense import (
     theorem4_HF,
     theorem5_instances,
 )
+from .exact_spectrum import ExactSpectrumError, exact_spectrum_attack, rekey_study
 from .ho_kalman import HoKalmanResult, block_hankel, ho_kalman
 from .metrics import (
     eig_error,
@@ -61,6 +62,7 @@ from .theorem6 import Theorem6Stream, theorem6_eigenvalues
 __all__ = [
     "AttackRefused",
     "AttackResult",
+    "ExactSpectrumError",
     "F_block",
     "H_block",
     "HoKalmanResult",
@@ -73,6 +75,7 @@ __all__ = [
     "cost_uncertainty_set",
     "eig_error",
     "epsilon_Y",
+    "exact_spectrum_attack",
     "gap_rank",
     "ho_kalman",
     "homogeneous_part",
@@ -82,6 +85,7 @@ __all__ = [
     "match_values",
     "polynomial_input_remark",
     "proposition1_key",
+    "rekey_study",
     "relative_error",
     "row_slice",
     "similarity_residual",
