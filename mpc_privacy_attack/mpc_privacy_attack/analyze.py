@@ -10,12 +10,13 @@ computed only when a model is given (``--truth``), outside the cloud's view.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mpc_privacy_attack.bag import SessionData, read_session
+from mpc_privacy_attack.bag import SessionData, needs_recovery, read_session, recover_bag
 from mpc_privacy_attack.live import EavesdropperCore, Estimate, evaluate
 from mpc_privacy_cloud import topics
 from mpc_privacy_plant.models import PlantModel
@@ -58,6 +59,13 @@ def analyze_bag(bag: Path | str, out: Path | str, *, truth: PlantModel | None = 
     """Analyse one session bag; returns the report (also written to ``out``)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    recovery = None
+    if needs_recovery(bag):
+        target = out / "recovered_bag"
+        if target.exists():
+            shutil.rmtree(target)
+        recovery = recover_bag(bag, target)
+        bag = target
     data = read_session(bag)
     if not data.structures and not data.handshakes:
         from mpc_privacy_attack.bag import BagError
@@ -75,6 +83,10 @@ def analyze_bag(bag: Path | str, out: Path | str, *, truth: PlantModel | None = 
         "refusals": dict(core.refusals),
         "live_comparison": compare_with_live(estimates, data.estimates),
     }
+    if recovery is not None:
+        report["recovery"] = {"source": str(recovery.source), "messages_recovered": recovery.messages,
+                              "file_bytes": recovery.file_bytes, "readable_bytes": recovery.readable_bytes,
+                              "lost_bytes": recovery.lost_bytes, "last_timestamp_ns": recovery.last_timestamp_ns}
     series: dict[str, tuple[list[int], list[float]]] = {}
     for name, est in core.latest.items():
         entry: dict[str, Any] = {"instances_used": est.instances_used, "eig_est": _eig_pairs(est.eigenvalues),
@@ -130,6 +142,10 @@ def render_markdown(report: dict[str, Any]) -> str:
              f"- mechanisms: {', '.join(report['mechanisms']) or 'none'}; key epochs: {report['key_epochs']}; "
              f"instances: {report['instances']}",
              f"- messages per topic: {report['messages']}"]
+    if "recovery" in report:
+        r = report["recovery"]
+        lines.append(f"- **recovered** from an unclosed bag: {r['messages_recovered']} messages; the last "
+                     f"{r['lost_bytes']} of {r['file_bytes']} bytes (the unfinished chunk) were lost")
     if "rmse" in report:
         lines.append(f"- RMSE of y (‖y‖₂/√K): {report['rmse']:.4f}")
     live = report["live_comparison"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from struct import error as struct_error
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,8 @@ import numpy as np
 from mpc_privacy_attack.cloud_view import instance_view, solution_view, structure_view
 from mpc_privacy_cloud import topics
 
-__all__ = ["BagError", "SessionBagWriter", "SessionData", "read_session", "session_typestore"]
+__all__ = ["BagError", "Recovery", "SessionBagWriter", "SessionData", "read_session", "recover_bag",
+           "session_typestore"]
 
 
 class BagError(RuntimeError):
@@ -73,6 +75,7 @@ class SessionBagWriter:
             for topic, msgtype in (topic_types or topics.SESSION_TOPICS).items()
         }
         self.counts: Counter[str] = Counter()
+        self.topics = frozenset(self._connections)
         self.closed = False
 
     def write(self, topic: str, timestamp_ns: int, data: bytes | memoryview) -> None:
@@ -120,6 +123,70 @@ _LISTS = {topics.QP_STRUCTURE: "structures", topics.QP_INSTANCE: "instances", to
           topics.SEPARATE_HANDSHAKE: "handshakes"}
 
 
+@dataclass(frozen=True)
+class Recovery:
+    """What :func:`recover_bag` salvaged from a bag whose writer never closed it."""
+
+    source: Path
+    bag: Path
+    messages: dict[str, int]
+    file_bytes: int
+    readable_bytes: int  # offset of the end of the last complete record
+    lost_bytes: int  # the unfinished tail (the chunk the writer still held in memory, and beyond)
+    last_timestamp_ns: int | None
+
+
+def needs_recovery(path: Path | str) -> bool:
+    """True for a bag directory with an MCAP file but no ``metadata.yaml`` (a killed writer)."""
+    path = Path(path)
+    return path.is_dir() and not (path / "metadata.yaml").exists() and any(path.glob("*.mcap"))
+
+
+def recover_bag(path: Path | str, out: Path | str) -> Recovery:
+    """Rewrite the complete records of an unclosed MCAP bag as a proper bag at ``out``.
+
+    A writer killed with SIGKILL leaves the MCAP file without its summary and footer and without
+    ``metadata.yaml``; the chunks it finished are intact. They are read sequentially with the
+    ``mcap`` library's stream reader up to the first incomplete record, and written again with
+    :class:`SessionBagWriter`. The returned :class:`Recovery` says exactly how many messages per
+    topic survived and how many bytes at the end of the file were lost.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    path, out = Path(path), Path(out)
+    files = sorted(path.glob("*.mcap"))
+    if not files:
+        raise BagError(f"{path}: no MCAP file to recover")
+    source = files[0]
+    size = source.stat().st_size
+    channels: dict[int, str] = {}
+    counts: Counter[str] = Counter()
+    last_t: int | None = None
+    writer = SessionBagWriter(out)
+    readable = 0
+    try:
+        with source.open("rb") as f:
+            reader = StreamReader(f, skip_magic=False)
+            try:
+                for record in reader.records:
+                    if isinstance(record, Channel):
+                        channels[record.id] = record.topic
+                    elif isinstance(record, Message) and channels.get(record.channel_id) in writer.topics:
+                        topic = channels[record.channel_id]
+                        writer.write(topic, record.log_time, record.data)
+                        counts[topic] += 1
+                        last_t = record.log_time
+                    readable = f.tell()
+            except (McapError, EOFError, ValueError, struct_error):
+                pass  # the unfinished tail
+    finally:
+        writer.close()
+    return Recovery(source=source, bag=out, messages=dict(counts), file_bytes=size, readable_bytes=readable,
+                    lost_bytes=size - readable, last_timestamp_ns=last_t)
+
+
 def read_session(path: Path | str) -> SessionData:
     """Decode a session bag with the definitions embedded in it (``AnyReader``)."""
     from rosbags.highlevel import AnyReader
@@ -127,6 +194,9 @@ def read_session(path: Path | str) -> SessionData:
     path = Path(path)
     if not path.exists():
         raise BagError(f"{path}: no such bag")
+    if needs_recovery(path):
+        raise BagError(f"{path}: the bag was not closed (no metadata.yaml); recover it with recover_bag() "
+                       "(mpc-privacy analyze does so automatically)")
     data = SessionData()
     try:
         with AnyReader([path]) as reader:
