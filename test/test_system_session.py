@@ -31,7 +31,8 @@ def _session(mechanism: str, tmp_path, **kw):
     return summary, read_session(tmp_path / "bag")
 
 
-@pytest.mark.parametrize("mechanism", ["dense", "affine", "affine_permuted"])
+@pytest.mark.parametrize("mechanism", ["dense", "affine", "affine_permuted", "separate", "separate_lifted",
+                                       "polynomial"])
 def test_session_matches_the_plain_closed_loop_and_records_everything(mechanism, tmp_path, model):
     summary, data = _session(mechanism, tmp_path)
     assert summary["steps"] == STEPS
@@ -53,11 +54,16 @@ def test_session_matches_the_plain_closed_loop_and_records_everything(mechanism,
     assert data.counts[topics.PLANT_CONTROL] == STEPS
     assert data.counts[topics.QP_INSTANCE] == STEPS
     assert data.counts[topics.QP_SOLUTION] == STEPS
-    assert data.counts[topics.QP_STRUCTURE] == 1
+    separate = mechanism.startswith("separate") or mechanism == "polynomial"
+    assert data.counts.get(topics.SEPARATE_HANDSHAKE if separate else topics.QP_STRUCTURE, 0) == 1
+    assert topics.QP_STRUCTURE not in data.counts if separate else topics.SEPARATE_HANDSHAKE not in data.counts
     assert data.counts.get(topics.ATTACK_ESTIMATE, 0) >= 1
-    # ... and decodes to the arrays that were sent: the states are exactly the plant's x_k.
-    mpc = model.dense(HORIZON)
-    assert data.structures[0]["H"].shape == mpc.H.shape
+    # ... and decodes to the arrays that were sent.
+    if separate:
+        assert data.handshakes[0]["handshake"].mechanism == mechanism
+        assert all(i["x0"].size == data.handshakes[0]["handshake"].n for i in data.instances)
+    else:
+        assert data.structures[0]["H"].shape == model.dense(HORIZON).H.shape
     steps = [s["step"] for s in data.states]
     assert steps == list(range(STEPS))
 
@@ -96,3 +102,18 @@ def test_eavesdropper_equals_the_library_attack_on_the_same_data(tmp_path, model
     assert last["instances_used"] == STEPS
     assert np.allclose(np.sort_complex(last["eig"]), np.sort_complex(batch.estimates["eigenvalues"]),
                        rtol=0, atol=1e-12)
+
+
+def test_separate_form_eavesdropper_equals_theorem1_on_the_handshake(tmp_path, model):
+    from mpc_privacy_attack.attacks import theorem1_separate
+    from mpc_privacy_attack.attacks.metrics import eig_error
+
+    summary, data = _session("separate", tmp_path)
+    hs = data.handshakes[0]["handshake"]
+    lib = theorem1_separate(hs.A, hs.B, hs.M[: hs.n + hs.m, : hs.n + hs.m])
+    live = [e for e in data.estimates if e["attack"] == "theorem1"]
+    assert len(live) == 1
+    assert np.array_equal(np.sort_complex(live[0]["eig"]), np.sort_complex(lib.estimates["eigenvalues"]))
+    # Theorem 1 gives TAT⁻¹ exactly: its spectrum is the plant's to rounding (κ(T) ≲ 1e6 here).
+    assert eig_error(np.linalg.eigvals(model.A), lib.estimates["eigenvalues"]) < 1e-8
+    assert summary["attack"]["name"] == "theorem1"

@@ -26,7 +26,7 @@ def replay(data: SessionData, *, n: int | None = None) -> tuple[EavesdropperCore
     """Feed the recorded cloud traffic through a fresh eavesdropper core; return it and every estimate."""
     core = EavesdropperCore(n=n)
     handlers = {topics.QP_STRUCTURE: core.on_structure, topics.QP_INSTANCE: core.on_instance,
-                topics.QP_SOLUTION: core.on_solution}
+                topics.QP_SOLUTION: core.on_solution, topics.SEPARATE_HANDSHAKE: core.on_handshake}
     estimates: list[Estimate] = []
     for topic, view in data.cloud_stream():
         estimates.extend(handlers[topic](view))
@@ -34,18 +34,23 @@ def replay(data: SessionData, *, n: int | None = None) -> tuple[EavesdropperCore
 
 
 def compare_with_live(estimates: list[Estimate], live: list[dict[str, Any]]) -> dict[str, Any]:
-    """Largest difference between offline and live eigenvalue estimates, matched by (attack, instances)."""
-    offline = {(e.attack, e.instances_used): np.sort_complex(e.eigenvalues) for e in estimates}
+    """Largest difference between the offline and the live estimates, attack by attack in order."""
+    offline: dict[str, list[Estimate]] = {}
+    for e in estimates:
+        offline.setdefault(e.attack, []).append(e)
+    seen: dict[str, int] = {}
     worst, compared, missing = 0.0, 0, 0
     for rec in live:
-        key = (rec["attack"], rec["instances_used"])
-        mine = offline.get(key)
-        if mine is None or mine.size != rec["eig"].size:
+        i = seen[rec["attack"]] = seen.get(rec["attack"], -1) + 1
+        mine = offline.get(rec["attack"], [])
+        if i >= len(mine) or mine[i].instances_used != rec["instances_used"] \
+                or mine[i].eigenvalues.size != rec["eig"].size:
             missing += 1
             continue
         compared += 1
-        if mine.size:
-            worst = max(worst, float(np.max(np.abs(mine - np.sort_complex(rec["eig"])))))
+        if rec["eig"].size:
+            diff = np.abs(np.sort_complex(mine[i].eigenvalues) - np.sort_complex(rec["eig"]))
+            worst = max(worst, float(np.max(diff)))
     return {"compared": compared, "missing": missing, "max_abs_eig_difference": worst,
             "matches_live": compared > 0 and missing == 0 and worst == 0.0}
 
@@ -72,12 +77,12 @@ def analyze_bag(bag: Path | str, out: Path | str, *, truth: PlantModel | None = 
 
         raise BagError(f"{bag}: the bag holds no QP structure: nothing the cloud saw can be analysed")
     core, estimates = replay(data)
-    mechanisms = sorted({s["mechanism"] for s in data.structures})
+    mechanisms = sorted({s["mechanism"] for s in data.structures + data.handshakes})
     report: dict[str, Any] = {
         "bag": str(bag),
         "messages": data.counts,
         "mechanisms": mechanisms,
-        "key_epochs": len(data.structures),
+        "key_epochs": len(data.structures) + len(data.handshakes),
         "instances": len(data.instances),
         "attacks": {},
         "refusals": dict(core.refusals),

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from mpc_privacy_attack.cloud_view import instance_view, solution_view, structure_view
+from mpc_privacy_attack.cloud_view import handshake_view, instance_view, solution_view, structure_view
 from mpc_privacy_cloud import topics
 
 __all__ = ["BagError", "Recovery", "SessionBagWriter", "SessionData", "read_session", "recover_bag",
@@ -107,14 +107,14 @@ class SessionData:
     states: list[dict[str, Any]] = field(default_factory=list)  # step, x, y
     inputs: list[dict[str, Any]] = field(default_factory=list)  # step, u, source
     estimates: list[dict[str, Any]] = field(default_factory=list)  # attack, instances_used, eig
-    handshakes: list[Any] = field(default_factory=list)  # separate-form handshakes (raw messages)
+    handshakes: list[dict[str, Any]] = field(default_factory=list)  # separate-form handshake views
     #: (topic, index into that topic's list) in arrival order, to replay the session as it happened
     order: list[tuple[str, int]] = field(default_factory=list)
 
     def cloud_stream(self) -> list[tuple[str, dict[str, Any]]]:
         """What the cloud received and sent, in recorded order: (topic, view) pairs."""
         lists = {topics.QP_STRUCTURE: self.structures, topics.QP_INSTANCE: self.instances,
-                 topics.QP_SOLUTION: self.solutions}
+                 topics.QP_SOLUTION: self.solutions, topics.SEPARATE_HANDSHAKE: self.handshakes}
         return [(t, lists[t][i]) for t, i in self.order if t in lists]
 
 
@@ -226,7 +226,7 @@ def _collect(data: SessionData, topic: str, msg: Any) -> None:
     elif topic == topics.PLANT_CONTROL:
         data.inputs.append({"step": int(msg.step), "u": _arr(msg.u), "source": int(msg.source)})
     elif topic == topics.SEPARATE_HANDSHAKE:
-        data.handshakes.append(msg)
+        data.handshakes.append(handshake_view(msg))
     elif topic == topics.ATTACK_ESTIMATE:
         data.estimates.append({"attack": msg.attack, "instances_used": int(msg.instances_used),
                                "eig": _arr(msg.eig_real) + 1j * _arr(msg.eig_imag),

@@ -34,3 +34,11 @@ def solution_view(msg: Any) -> dict[str, Any]:
     """``QPSolution`` → {instance, epoch, zeta, status, solve_time}."""
     return {"instance": int(msg.instance), "epoch": int(msg.key_epoch), "zeta": _arr(msg.zeta),
             "status": int(msg.status), "solve_time": float(msg.solve_time)}
+
+
+def handshake_view(msg: Any) -> dict[str, Any]:
+    """``SeparateHandshake`` → {epoch, mechanism, horizon, handshake (separate_mpc.SeparateHandshake)}."""
+    from mpc_privacy_cloud.msg_convert import handshake_from_msg
+
+    hs, horizon = handshake_from_msg(msg)
+    return {"epoch": hs.epoch, "mechanism": hs.mechanism, "horizon": horizon, "handshake": hs}

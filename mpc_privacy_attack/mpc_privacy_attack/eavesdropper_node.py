@@ -14,10 +14,10 @@ import sys
 import numpy as np
 from rclpy.node import Node
 
-from mpc_privacy_attack.cloud_view import instance_view, solution_view, structure_view
+from mpc_privacy_attack.cloud_view import handshake_view, instance_view, solution_view, structure_view
 from mpc_privacy_attack.live import EavesdropperCore, Estimate, evaluate
 from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.msg_convert import matrix_to_msg
+from mpc_privacy_cloud.msg_convert import MessageError, matrix_to_msg
 from mpc_privacy_cloud.ros_main import run_node
 from mpc_privacy_cloud.ros_params import ParameterSet, non_negative
 
@@ -39,12 +39,14 @@ class EavesdropperNode(Node):
             from mpc_privacy_plant.models import load_model
 
             self.truth = load_model(self.params["ground_truth_model_file"])
-        from mpc_privacy_msgs.msg import AttackEstimate, QPInstance, QPSolution, QPStructure
+        from mpc_privacy_msgs.msg import AttackEstimate, QPInstance, QPSolution, QPStructure, SeparateHandshake
 
         self._msg = AttackEstimate
         self._pub = self.create_publisher(AttackEstimate, topics.ATTACK_ESTIMATE, topics.stream_qos())
         self.create_subscription(QPStructure, topics.QP_STRUCTURE,
                                  lambda m: self._emit(self.core.on_structure(structure_view(m))),
+                                 topics.structure_qos())
+        self.create_subscription(SeparateHandshake, topics.SEPARATE_HANDSHAKE, self._on_handshake,
                                  topics.structure_qos())
         self.create_subscription(QPInstance, topics.QP_INSTANCE,
                                  lambda m: self._emit(self.core.on_instance(instance_view(m))), topics.stream_qos())
@@ -53,6 +55,14 @@ class EavesdropperNode(Node):
         self.published: list[Estimate] = []
         self._counts: dict[str, int] = {}
         self.get_logger().info("eavesdropper node up")
+
+    def _on_handshake(self, msg) -> None:
+        try:
+            view = handshake_view(msg)
+        except MessageError as exc:
+            self.get_logger().warning(f"unusable handshake: {exc}", throttle_duration_sec=2.0)
+            return
+        self._emit(self.core.on_handshake(view))
 
     def _emit(self, estimates: list[Estimate]) -> None:
         for est in estimates:
@@ -85,7 +95,8 @@ class EavesdropperNode(Node):
     def summary(self, model) -> dict:
         """The ``attack`` entry of summary.json, evaluated against ``model`` (outside the cloud's view)."""
         best = None
-        for name in ("theorem2", "exact_spectrum", "theorem3", "theorem6"):
+        for name in ("theorem2", "exact_spectrum", "theorem1", "corollary1", "corollary2", "polynomial_remark",
+                     "theorem3", "theorem6"):
             if name in self.core.latest:
                 best = self.core.latest[name]
                 break

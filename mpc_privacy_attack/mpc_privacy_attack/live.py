@@ -13,6 +13,10 @@ Which attack runs for which mechanism (design.md table; the strongest that appli
 ``permuted``/``dense_permuted`` exact spectrum (issue 9: permutation hides nothing) + Theorem 5 stream
 ``affine``                     exact spectrum on (G̃, ẽ)
 ``affine_permuted[_rekeyed]``  exact spectrum on (G̃, ẽ) + Theorem 6 stream, per key epoch
+``separate[_rekeyed]``         Theorem 1 on the handshake (Ã, B̃, M̃)
+``separate_affine``            Corollary 1
+``separate_lifted*``, noise    Corollary 2 (the nonzero spectrum of A)
+``polynomial``                 the polynomial remark
 =============================  =====================================================================
 
 No rclpy import.
@@ -26,7 +30,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_attack.attacks import AttackRefused, AttackResult, Theorem3Stream, Theorem6Stream, theorem2_full
+from mpc_privacy_attack.attacks import (
+    AttackRefused,
+    AttackResult,
+    Theorem3Stream,
+    Theorem6Stream,
+    corollary1_affine,
+    corollary2_lifted,
+    polynomial_input_remark,
+    theorem1_separate,
+    theorem2_full,
+)
 from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_spectrum_attack
 
 Array = NDArray[np.float64]
@@ -88,6 +102,7 @@ class EavesdropperCore:
         self.latest: dict[str, Estimate] = {}
         self.refusals: dict[str, str] = {}
         self.instances_seen = 0
+        self._handshakes: set[tuple[str, int]] = set()
 
     # -- dimensions from the public structure -----------------------------------------
     @staticmethod
@@ -125,6 +140,41 @@ class EavesdropperCore:
         if mech.startswith("affine_permuted"):
             ep.theorem6 = Theorem6Stream(reg=self.theorem6_reg, n=self.n)
         return out
+
+    def on_handshake(self, view: dict[str, Any]) -> list[Estimate]:
+        """A separate-form handshake (Section 3): Theorem 1, Corollaries 1–2 or the polynomial
+        remark, depending on the (public) mechanism; the whole attack needs nothing else."""
+        hs = view["handshake"]
+        key = ("handshake", hs.epoch)
+        if key in self._handshakes:
+            return []
+        self._handshakes.add(key)
+        n, m = hs.n, hs.m
+        mech = hs.mechanism
+        M = hs.M[: n + m, : n + m]
+        if hs.degree > 1:
+            from mpc_privacy_cloud.separate_mpc import monomials
+
+            def dynamics(x: Array, u: Array) -> Array:
+                return hs.A @ x + hs.B @ u + hs.E_z @ monomials(x, hs.degree) + hs.c_x
+
+            def stage_cost(x: Array, u: Array) -> float:
+                psi = np.concatenate([x, u, monomials(x, hs.degree), [1.0]])
+                return float(psi @ hs.M @ psi)
+
+            name, run = "polynomial_remark", lambda: polynomial_input_remark(dynamics, stage_cost, n, m, hs.degree)
+        elif "lifted" in mech or mech == "structured_noise":
+            name, run = "corollary2", lambda: corollary2_lifted(hs.A, hs.B, M)
+        elif "affine" in mech:
+            name, run = "corollary1", lambda: corollary1_affine(hs.A, hs.B, M, offset=hs.c_x)
+        else:
+            name, run = "theorem1", lambda: theorem1_separate(hs.A, hs.B, M)
+        res = self._run(name, run)
+        if res is None:
+            return []
+        if "eigenvalues_nonzero" in res.estimates:
+            res.estimates["eigenvalues"] = res.estimates["eigenvalues_nonzero"]
+        return [self._publish(name, mech, res, 0, -1)]
 
     def on_instance(self, instance: dict[str, Any]) -> list[Estimate]:
         """An instance sent to the cloud."""

@@ -14,7 +14,7 @@ import numpy as np
 from rclpy.node import Node
 
 from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.msg_convert import MessageError, matrix_from_msg, vector_from_msg
+from mpc_privacy_cloud.msg_convert import MessageError, handshake_from_msg, matrix_from_msg, vector_from_msg
 from mpc_privacy_cloud.qp import QPStatus
 from mpc_privacy_cloud.ros_main import run_node
 from mpc_privacy_cloud.ros_params import ParameterSet, fraction, non_negative, one_of, positive
@@ -37,6 +37,7 @@ def answer_to_msg(answer: CloudAnswer):
                      solve_time=float(answer.solve_time), primal_residual=float(answer.primal_residual),
                      dual_residual=float(answer.dual_residual), solver=answer.solver)
     msg.zeta = answer.zeta
+    msg.states = answer.states
     return msg
 
 
@@ -60,10 +61,12 @@ class CloudNode(Node):
         self.service = CloudService(eps=self.params["eps"], max_iter=self.params["max_iter"],
                                     time_limit=budget if budget > 0 else None,
                                     direct_solve_method=self.params["direct_solve_method"])
-        from mpc_privacy_msgs.msg import QPInstance, QPSolution, QPStructure
+        from mpc_privacy_msgs.msg import QPInstance, QPSolution, QPStructure, SeparateHandshake
 
         self._pub = self.create_publisher(QPSolution, topics.QP_SOLUTION, topics.stream_qos())
         self.create_subscription(QPStructure, topics.QP_STRUCTURE, self._on_structure, topics.structure_qos())
+        self.create_subscription(SeparateHandshake, topics.SEPARATE_HANDSHAKE, self._on_handshake,
+                                 topics.structure_qos())
         self.create_subscription(QPInstance, topics.QP_INSTANCE, self._on_instance, topics.stream_qos())
         self.rejected = 0
         self.get_logger().info(f"cloud node up (solver clarabel, eps={self.params['eps']:g})")
@@ -87,6 +90,16 @@ class CloudNode(Node):
         self.get_logger().info(f"structure of key epoch {msg.key_epoch}: {n} variables, "
                                f"{self.service.n_constraints} constraints")
 
+    def _on_handshake(self, msg) -> None:
+        try:
+            handshake, horizon = handshake_from_msg(msg)
+            self.service.set_handshake(handshake, horizon)
+        except (MessageError, StructureError) as exc:
+            self._warn(f"rejected separate-form handshake of epoch {msg.key_epoch}: {exc}")
+            return
+        self.get_logger().info(f"separate-form handshake of key epoch {msg.key_epoch} ({msg.mechanism}): "
+                               f"{handshake.n} transformed states, {handshake.m} inputs, N = {horizon}")
+
     def _on_instance(self, msg) -> None:
         if self.params["drop_fraction"] > 0 and self._drop_rng.random() < self.params["drop_fraction"]:
             self.dropped.append(int(msg.instance))  # simulated loss on the plant–cloud link
@@ -99,7 +112,10 @@ class CloudNode(Node):
             answer = CloudAnswer(int(msg.instance), int(msg.key_epoch), QPStatus.INVALID_INPUT,
                                  message=str(exc))
         else:
-            answer = self.service.solve(int(msg.instance), int(msg.key_epoch), f, e, x0)
+            if self.service.separate and not f.size:
+                answer = self.service.solve_separate(int(msg.instance), int(msg.key_epoch), x0)
+            else:
+                answer = self.service.solve(int(msg.instance), int(msg.key_epoch), f, e, x0)
         if not answer.ok:
             self._warn(f"instance {answer.instance}: {answer.status}: {answer.message}")
         self._pub.publish(answer_to_msg(answer))

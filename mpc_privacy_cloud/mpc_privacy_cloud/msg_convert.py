@@ -104,3 +104,66 @@ def vector_from_msg(
         if not allow_inf and np.isinf(arr).any():
             raise MessageError(f"{field}: contains Inf")
     return arr
+
+
+#: SeparateHandshake message field → SeparateHandshake attribute (matrices, then vectors).
+_HANDSHAKE_MATRICES = {"a": "A", "b": "B", "c": "C", "e_z": "E_z", "m": "M", "p": "P", "ex": "Ex", "eu": "Eu",
+                       "ez": "EZ", "cy": "Cy"}
+_HANDSHAKE_VECTORS = ("c_x", "c_y", "e0", "lo", "hi", "cy0", "y_lo", "y_hi")
+
+
+def handshake_to_msg(hs, horizon: int):
+    """``SeparateHandshake`` message of the cloud-visible handshake ``hs`` (separate_mpc.SeparateHandshake)."""
+    from mpc_privacy_msgs.msg import SeparateHandshake
+
+    msg = SeparateHandshake(key_epoch=int(hs.epoch), mechanism=hs.mechanism, horizon=int(horizon),
+                            degree=int(hs.degree))
+    for field, attr in _HANDSHAKE_MATRICES.items():
+        setattr(msg, field, matrix_to_msg(getattr(hs, attr)))  # (q, 0) blocks keep their row count
+    for field in _HANDSHAKE_VECTORS:
+        setattr(msg, field, np.asarray(getattr(hs, field), dtype=np.float64))
+    return msg
+
+
+def handshake_from_msg(msg):
+    """``(SeparateHandshake, horizon)`` from a message, validated (shapes consistent, finite data)."""
+    from mpc_privacy_cloud.separate_mpc import SeparateHandshake
+
+    mats = {attr: matrix_from_msg(getattr(msg, field), field, allow_empty=True)
+            for field, attr in _HANDSHAKE_MATRICES.items()}
+    vecs = {field: vector_from_msg(getattr(msg, field), field, allow_inf=field in ("lo", "hi", "y_lo", "y_hi"))
+            for field in _HANDSHAKE_VECTORS}
+    n = mats["A"].shape[0]
+    if mats["A"].shape != (n, n) or n == 0:
+        raise MessageError(f"a: Ã must be square and non-empty, got {mats['A'].shape}")
+    m = mats["B"].shape[1] if mats["B"].size else 0
+    if mats["B"].shape != (n, m) or m == 0:
+        raise MessageError(f"b: B̃ must be {n} × m̃, got {mats['B'].shape}")
+    z = mats["E_z"].shape[1] if mats["E_z"].size else 0
+    if not mats["E_z"].size:
+        mats["E_z"] = np.zeros((n, 0))
+    q = vecs["lo"].size
+    for name, shape in (("M", (n + m + z + 1,) * 2), ("P", (n + 1, n + 1))):
+        if mats[name].shape != shape:
+            raise MessageError(f"{name.lower()}: expected shape {shape}, got {mats[name].shape}")
+    for name, cols in (("Ex", n), ("Eu", m), ("EZ", z)):
+        if not mats[name].size:
+            mats[name] = np.zeros((q, cols))
+        if mats[name].shape != (q, cols):
+            raise MessageError(f"{name.lower()}: expected shape {(q, cols)}, got {mats[name].shape}")
+    for name in ("e0", "hi"):
+        if vecs[name].size != q:
+            raise MessageError(f"{name}: expected {q} entries, got {vecs[name].size}")
+    r = vecs["y_lo"].size
+    if not mats["Cy"].size:
+        mats["Cy"] = np.zeros((r, n))
+    if mats["Cy"].shape != (r, n) or vecs["cy0"].size != r or vecs["y_hi"].size != r:
+        raise MessageError(f"cy: output bounds need Cy ({r} × {n}), cy0 and y_hi of {r} entries")
+    p = mats["C"].shape[0]
+    if mats["C"].shape != (p, n) or vecs["c_x"].size != n or vecs["c_y"].size != p:
+        raise MessageError("c, c_x, c_y: inconsistent with Ã")
+    hs = SeparateHandshake(mechanism=str(msg.mechanism), epoch=int(msg.key_epoch), degree=int(msg.degree),
+                           **mats, **vecs)
+    if int(msg.horizon) < 1:
+        raise MessageError("horizon: must be >= 1")
+    return hs, int(msg.horizon)

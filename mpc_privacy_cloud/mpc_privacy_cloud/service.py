@@ -46,6 +46,7 @@ class CloudAnswer:
     primal_residual: float = float("nan")
     dual_residual: float = float("nan")
     solver: str = "clarabel"
+    states: Array = field(default_factory=lambda: np.zeros(0))  # separate form: x̃_0 … x̃_N, row-major
 
     @property
     def ok(self) -> bool:
@@ -107,6 +108,51 @@ class CloudService:
         self._F: Array | None = None
         self._W: Array | None = None
         self._O: Array | None = None
+        self._separate = None  # SeparateCloudMPC of the current handshake (separate form)
+
+    def set_handshake(self, handshake, horizon: int) -> None:
+        """Adopt a separate-form handshake: build the cloud's own MPC from it (Section 3).
+
+        Raises StructureError when the handshake cannot be turned into a convex dense QP.
+        """
+        from mpc_privacy_cloud.separate_mpc import SeparateCloudMPC, SeparateMPCError
+
+        try:
+            cloud_mpc = SeparateCloudMPC(handshake, horizon, eps=self._options["eps"])
+            check_hessian(cloud_mpc.dense.H)
+        except (SeparateMPCError, QPInputError, ValueError, np.linalg.LinAlgError) as exc:
+            raise StructureError(str(exc)) from None
+        self._separate = cloud_mpc
+        self._solver = None
+        self.key_epoch = int(handshake.epoch)
+        self.n_vars = horizon * handshake.m
+        self.n_constraints = cloud_mpc.dense.n_constraints
+        self.structures_received += 1
+
+    @property
+    def separate(self) -> bool:
+        """True when the current epoch is a separate-form handshake."""
+        return self._separate is not None
+
+    def solve_separate(self, instance: int, key_epoch: int, x_tilde: Array) -> CloudAnswer:
+        """Solve the cloud's MPC for the transformed state ``x̃_k``; never raises."""
+        from mpc_privacy_cloud.separate_mpc import SeparateInstance, SeparateMPCError
+
+        if self._separate is None or key_epoch != self.key_epoch:
+            have = "none" if self.key_epoch is None else str(self.key_epoch)
+            return CloudAnswer(instance, key_epoch, NO_STRUCTURE,
+                               message=f"no handshake for key epoch {key_epoch} (have {have})")
+        try:
+            sol = self._separate.solve(SeparateInstance(index=instance, epoch=key_epoch,
+                                                        x_tilde=np.asarray(x_tilde, dtype=np.float64)))
+        except (SeparateMPCError, QPInputError, ValueError) as exc:
+            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=str(exc))
+        ok = sol.status.ok
+        return CloudAnswer(instance=instance, key_epoch=key_epoch, status=sol.status,
+                           zeta=sol.u_tilde.reshape(-1) if ok else np.zeros(0),
+                           states=sol.x_tilde.reshape(-1) if ok else np.zeros(0),
+                           message="" if sol.status is QPStatus.SOLVED else sol.status.value,
+                           solve_time=float(sol.solve_time))
 
     def set_structure(
         self,
@@ -149,6 +195,7 @@ class CloudService:
         except (QPInputError, ValueError, np.linalg.LinAlgError) as exc:
             raise StructureError(str(exc)) from None
         self._solver = solver
+        self._separate = None
         self._F, self._W, self._O = F_, W_, O_
         self.key_epoch = int(key_epoch)
         self.n_vars, self.n_constraints = Hs.shape[0], G_.shape[0]

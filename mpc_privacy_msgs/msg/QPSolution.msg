@@ -13,6 +13,9 @@ std_msgs/Header header
 uint64 instance               # the instance this answers
 uint32 key_epoch              # the epoch of the structure used
 float64[] zeta                # ζ*_i (n_vars); empty unless status is SOLVED or ALMOST_SOLVED
+                              # (separate form: the transformed input sequence ũ_0 … ũ_{N−1}, row-major)
+float64[] states              # separate form only: the predicted transformed states x̃_0 … x̃_N
+                              # ((N + 1) × ñ, row-major); empty for the dense form
 uint8 status                  # one of the STATUS_* constants
 string message                # human-readable reason when status is not SOLVED
 float64 objective             # ½ζᵀHζ + fᵀζ at ζ*

@@ -1,22 +1,31 @@
-# The separate-form handshake (Section 3): the transformed model eq:lin_transformed, the transformed
-# cost eq:mod_cost and the transformed bounds. Sent once per key epoch, reliable + transient_local.
-# The cloud solves its own MPC in transformed coordinates from this alone.
+# The separate-form handshake (Section 3): the transformed model, cost and bounds the cloud builds
+# its own MPC from (eq:lin_transformed, eq:aff_tr_system, eq:sys_T_high, eq:non_tr_system and the
+# costs eq:mod_cost, eq:aff_tr_cost, eq:cost_T_high, eq:non_tr_cost). Sent once per key epoch,
+# reliable + transient_local. Dimensions: ñ states, m̃ inputs, p̃ outputs, z monomials of Z(x̃)
+# (degree 2 … `degree`; z = 0 for the affine maps), q input-type bound rows, r output bound rows.
+#   dynamics   x̃⁺ = Ã x̃ + B̃ ũ + E_z Z(x̃) + c_x,   ỹ = C̃ x̃ + c_y
+#   stage cost ψᵀ M ψ with ψ = [x̃; ũ; Z(x̃); 1];   terminal cost [x̃; 1]ᵀ P [x̃; 1]
+#   bounds     lo ≤ Ex x̃ + Eu ũ + EZ Z(x̃) + e0 ≤ hi (k = 0 … N−1),  y_lo ≤ Cy x̃ + cy0 ≤ y_hi (k = 1 … N)
 std_msgs/Header header
 uint32 key_epoch
-string mechanism              # separate | separate_affine | separate_lifted | ...
+string mechanism              # separate | separate_affine | separate_lifted | polynomial | ...
 uint32 horizon                # prediction horizon N
+uint32 degree                 # degree of the polynomial input map (1 = affine)
 Matrix a                      # Ã (ñ × ñ)
 Matrix b                      # B̃ (ñ × m̃)
 Matrix c                      # C̃ (p̃ × ñ)
-Matrix m                      # M̃ ((ñ + m̃) × (ñ + m̃)), stage cost of [x̃; ũ]
-Matrix p                      # P̃ (ñ × ñ), terminal cost
-Matrix ex                     # input-type constraints lo_u ≤ Ex x̃_k + Eu ũ_k ≤ hi_u (q_u × ñ)
-Matrix eu                     # (q_u × m̃)
-float64[] u_lo                # (q_u), −inf allowed
-float64[] u_hi                # (q_u), +inf allowed
-Matrix cy                     # output constraints lo_y ≤ Cy x̃_k ≤ hi_y (q_y × ñ)
-float64[] y_lo                # (q_y)
-float64[] y_hi                # (q_y)
-float64[] state_offset        # affine offsets of eq:affine_tr where the mechanism uses them (else empty)
-float64[] input_offset
-float64[] output_offset
+float64[] c_x                 # (ñ) state offset of the dynamics
+float64[] c_y                 # (p̃) output offset
+Matrix e_z                    # E_z (ñ × z)
+Matrix m                      # M ((ñ + m̃ + z + 1) square), stage cost
+Matrix p                      # P ((ñ + 1) square), terminal cost
+Matrix ex                     # (q × ñ)
+Matrix eu                     # (q × m̃)
+Matrix ez                     # (q × z)
+float64[] e0                  # (q)
+float64[] lo                  # (q), −inf allowed
+float64[] hi                  # (q), +inf allowed
+Matrix cy                     # (r × ñ)
+float64[] cy0                 # (r)
+float64[] y_lo                # (r)
+float64[] y_hi                # (r)

@@ -16,12 +16,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_plant.mechanisms.dense import (
-    DenseMechanism,
+from mpc_privacy_cloud.qp import QPStatus
+from mpc_privacy_cloud.separate_mpc import SeparateHandshake, SeparateInstance, SeparateSolution
+from mpc_privacy_plant.mechanisms import (
+    MECHANISMS,
+    SEPARATE_VARIANTS,
     DenseMechanismError,
-    QPInstance,
-    QPStructure,
+    MechanismError,
+    SeparateMechanismError,
+    make_mechanism,
 )
+from mpc_privacy_plant.mechanisms.dense import QPInstance, QPStructure
 from mpc_privacy_plant.models import PlantModel
 
 Array = NDArray[np.float64]
@@ -66,7 +71,7 @@ class ProxyCore:
     N:
         Prediction horizon.
     mechanism:
-        A mechanism name of :data:`mpc_privacy_plant.mechanisms.dense.DENSE_VARIANTS`.
+        A mechanism name of :data:`mpc_privacy_plant.mechanisms.MECHANISMS` (dense or separate form).
     distribution, seed, rekey_every, refine:
         Key distribution (``"paper"`` or a better-conditioned one), seed (``None`` = OS entropy),
         key renewal period in instances, KKT polish of the answer on the plain problem.
@@ -83,10 +88,13 @@ class ProxyCore:
         rekey_every: int | None = None,
         refine: bool = True,
     ) -> None:
+        if mechanism not in MECHANISMS:
+            raise MechanismError(f"unknown mechanism {mechanism!r}; known: {sorted(MECHANISMS)}")
         self.model = model
         self.N = N
-        self.mpc = model.dense(N)
-        self.mechanism = DenseMechanism(mechanism, self.mpc, spec=distribution, seed=seed,
+        self.mpc = model.dense(N)  # the plain problem: the reference for every check
+        self.separate = mechanism in SEPARATE_VARIANTS
+        self.mechanism = make_mechanism(mechanism, model, N, distribution=distribution, seed=seed,
                                         rekey_every=rekey_every, refine=refine)
         self.counters = ProxyCounters()
         self._published_epoch: int | None = None
@@ -94,45 +102,59 @@ class ProxyCore:
         self._pending: dict[int, Array] = {}  # step -> state, for the plain checks
 
     # -- towards the cloud ----------------------------------------------------------
-    def request(self, k: int, x_k: Array) -> tuple[QPStructure | None, QPInstance]:
-        """The instance for step ``k`` (and the structure if its epoch was not published yet)."""
+    def request(self, k: int, x_k: Array) -> tuple[QPStructure | SeparateHandshake | None,
+                                                    QPInstance | SeparateInstance]:
+        """The instance for step ``k`` (and the structure, or the separate-form handshake, if its
+        epoch was not published yet)."""
         instance = self.mechanism.instance(k, x_k)
         self._pending[int(k)] = np.asarray(x_k, dtype=np.float64).copy()
         for old in [s for s in self._pending if s < k - 64]:
             del self._pending[old]
         structure = None
         if instance.epoch != self._published_epoch:
-            structure = self.mechanism.structure()
+            structure = self.current_structure()
             if self._published_epoch is not None:
                 self.counters.rekeys += 1
             self._published_epoch = instance.epoch
         return structure, instance
 
-    def current_structure(self) -> QPStructure:
-        """The structure of the current key epoch (to publish again, e.g. for a restarted cloud)."""
-        return self.mechanism.structure()
+    def current_structure(self) -> QPStructure | SeparateHandshake:
+        """The structure (or handshake) of the current key epoch, e.g. to publish again for a
+        restarted cloud."""
+        return self.mechanism.handshake() if self.separate else self.mechanism.structure()
+
+    @property
+    def answer_size(self) -> int:
+        """Entries of a valid answer: ``Nm`` (dense ζ*) or ``N m̃`` (separate form ũ sequence)."""
+        if self.separate:
+            return self.N * self.mechanism.handshake().m
+        return int(self.mpc.H.shape[0])
 
     # -- from the cloud -------------------------------------------------------------
-    def answer(self, k: int, zeta: Array | None, *, ok: bool = True, reason: str = "") -> Decision:
-        """Decide the input of step ``k`` from the cloud's ``ζ*`` (``ok=False``: the cloud failed)."""
+    def answer(self, k: int, zeta: Array | None, *, ok: bool = True, reason: str = "",
+               states: Array | None = None) -> Decision:
+        """Decide the input of step ``k`` from the cloud's ``ζ*`` (``ok=False``: the cloud failed).
+
+        Separate form: ``zeta`` is the ũ sequence and ``states`` the predicted x̃ sequence.
+        """
         x = self._pending.get(int(k))
         if x is None:
             return self._reject(k, "answer for an unknown or stale instance")
         if not ok or zeta is None:
             return self._reject(k, reason or "cloud reported failure")
         zeta_ = np.asarray(zeta, dtype=np.float64).reshape(-1)
-        if zeta_.size != self.mpc.H.shape[0]:
-            return self._reject(k, f"solution has {zeta_.size} entries, expected {self.mpc.H.shape[0]}")
+        if zeta_.size != self.answer_size:
+            return self._reject(k, f"solution has {zeta_.size} entries, expected {self.answer_size}")
         if not np.isfinite(zeta_).all():
             return self._reject(k, "solution contains NaN or Inf")
         try:
-            rec = self.mechanism.recover(k, zeta_)
-        except DenseMechanismError as exc:
+            rec = self.mechanism.recover(k, self._separate_solution(k, zeta_, states) if self.separate else zeta_)
+        except (DenseMechanismError, SeparateMechanismError, KeyError) as exc:
             return self._reject(k, str(exc))
         z = rec.z
         if not np.isfinite(z).all():
             return self._reject(k, "recovered plan is not finite")
-        G, rhs = self.mechanism.G, self.mechanism.W + self.mechanism.O @ x
+        G, rhs = self.mpc.G, self.mpc.rhs(x)
         if G.shape[0] and float(np.max(G @ z - rhs)) > CONSTRAINT_SLACK:
             return self._reject(k, "recovered plan violates the plain constraints")
         u0 = np.clip(z[: self.model.m], self.model.u_min, self.model.u_max)
@@ -140,6 +162,17 @@ class ProxyCore:
         self._pending.pop(int(k), None)
         self.counters.decisions[SOURCE_MPC] += 1
         return Decision(step=int(k), u=u0, source=SOURCE_MPC, z=z)
+
+    def _separate_solution(self, k: int, u_tilde: Array, states: Array | None) -> SeparateSolution | Array:
+        hs = self.mechanism.handshake()
+        u = u_tilde.reshape(self.N, hs.m)
+        if states is None or np.asarray(states).size != (self.N + 1) * hs.n:
+            return u  # mapped back by the recursion along the plain model
+        x = np.asarray(states, dtype=np.float64).reshape(self.N + 1, hs.n)
+        if not np.isfinite(x).all():
+            return u
+        return SeparateSolution(index=int(k), epoch=hs.epoch, u_tilde=u, x_tilde=x, status=QPStatus.SOLVED,
+                                solve_time=0.0)
 
     def fallback(self, k: int, reason: str = "no answer by the deadline") -> Decision:
         """The fallback input of step ``k``: the next block of the last valid plan, in the box."""

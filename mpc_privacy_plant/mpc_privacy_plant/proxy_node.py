@@ -21,10 +21,12 @@ from pathlib import Path
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 
 from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.msg_convert import MessageError, matrix_to_msg, vector_from_msg
+from mpc_privacy_cloud.msg_convert import MessageError, handshake_to_msg, matrix_to_msg, vector_from_msg
 from mpc_privacy_cloud.ros_main import run_node
 from mpc_privacy_cloud.ros_params import ParameterSet, non_negative, one_of, positive
-from mpc_privacy_plant.mechanisms.dense import DENSE_VARIANTS, QPInstance, QPStructure
+from mpc_privacy_cloud.separate_mpc import SeparateHandshake
+from mpc_privacy_plant.mechanisms import MECHANISMS
+from mpc_privacy_plant.mechanisms.dense import QPInstance, QPStructure
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.proxy_core import SOURCE_MPC, Decision, ProxyCore
 
@@ -42,11 +44,15 @@ def structure_to_msg(structure: QPStructure, horizon: int):
                w=[] if structure.W is None else structure.W)
 
 
-def instance_to_msg(instance: QPInstance):
-    """``QPInstance`` message of one cloud-visible instance."""
+def instance_to_msg(instance):
+    """``QPInstance`` message of one cloud-visible instance (dense QPInstance, or a separate-form
+    SeparateInstance whose transformed state x̃_k travels in ``x0``)."""
     from mpc_privacy_msgs.msg import QPInstance as Msg
 
     msg = Msg(instance=int(instance.index), key_epoch=int(instance.epoch))
+    if not isinstance(instance, QPInstance):
+        msg.x0 = instance.x_tilde
+        return msg
     for name in ("f", "e", "x0"):
         value = getattr(instance, name)
         if value is not None:
@@ -75,7 +81,7 @@ class ProxyNode(LifecycleNode):
             "model_file": ("", "YAML model file ('' = the built-in quadruple tank)", None),
             "scenario": ("", "scenario preset (authors | paper; '' = the model file's)", None),
             "horizon": (20, "prediction horizon N", positive),
-            "mechanism": ("affine_permuted", "privacy mechanism", one_of(*DENSE_VARIANTS)),
+            "mechanism": ("affine_permuted", "privacy mechanism", one_of(*MECHANISMS)),
             "key_distribution": ("paper", "paper (uniform ±1e3) | orthogonal", one_of("paper", "orthogonal")),
             "rekey_every": (0, "renew the key every this many instances (0 = never)", non_negative),
             "refine": (True, "polish answers on the plain problem (exact in floating point)", None),
@@ -95,7 +101,14 @@ class ProxyNode(LifecycleNode):
 
     # -- life cycle: the key exists between configure and cleanup ---------------------
     def on_configure(self, state: State) -> TransitionCallbackReturn:
-        from mpc_privacy_msgs.msg import ControlInput, PlantState, QPInstance, QPSolution, QPStructure
+        from mpc_privacy_msgs.msg import (
+            ControlInput,
+            PlantState,
+            QPInstance,
+            QPSolution,
+            QPStructure,
+            SeparateHandshake,
+        )
 
         try:
             model = self._model or load_model(self.params["model_file"] or None,
@@ -109,6 +122,8 @@ class ProxyNode(LifecycleNode):
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
         self._structure_pub = self.create_publisher(QPStructure, topics.QP_STRUCTURE, topics.structure_qos())
+        self._handshake_pub = self.create_publisher(SeparateHandshake, topics.SEPARATE_HANDSHAKE,
+                                                    topics.structure_qos())
         self._instance_pub = self.create_publisher(QPInstance, topics.QP_INSTANCE, topics.stream_qos())
         self._control_pub = self.create_publisher(ControlInput, topics.PLANT_CONTROL, topics.stream_qos())
         self._subs = [
@@ -143,7 +158,7 @@ class ProxyNode(LifecycleNode):
         self.core = None
         for entity in getattr(self, "_subs", []):
             self.destroy_subscription(entity)
-        for attr in ("_structure_pub", "_instance_pub", "_control_pub"):
+        for attr in ("_structure_pub", "_handshake_pub", "_instance_pub", "_control_pub"):
             if hasattr(self, attr):
                 self.destroy_publisher(getattr(self, attr))
                 delattr(self, attr)
@@ -163,9 +178,13 @@ class ProxyNode(LifecycleNode):
             self.get_logger().warning(f"state of step {k} refused: {exc}", throttle_duration_sec=2.0)
             self._decide(self.core.fallback(k, f"invalid state: {exc}"))
             return
-        structure, instance = self.core.request(k, x)
+        try:
+            structure, instance = self.core.request(k, x)
+        except ValueError as exc:  # e.g. a state the mechanism refuses
+            self._decide(self.core.fallback(k, f"cannot issue the instance: {exc}"))
+            return
         if structure is not None:
-            self._structure_pub.publish(structure_to_msg(structure, self.core.N))
+            self._publish_structure(structure)
         self._waiting[k] = time.perf_counter()
         self._instance_pub.publish(instance_to_msg(instance))
 
@@ -179,20 +198,27 @@ class ProxyNode(LifecycleNode):
             self.core.counters.rejections["unexpected solution"] += 1
             return
         if int(msg.status) == 8:  # STATUS_NO_STRUCTURE: a (re)started cloud missed the structure
-            self._structure_pub.publish(structure_to_msg(self.core.current_structure(), self.core.N))
+            self._publish_structure(self.core.current_structure())
         ok = int(msg.status) in _SOLVED_CODES
-        zeta = None
+        zeta = states = None
         if ok:
             try:
                 zeta = vector_from_msg(msg.zeta, "zeta")
+                states = vector_from_msg(msg.states, "states") if len(msg.states) else None
             except MessageError as exc:
                 ok, msg.message = False, str(exc)
         self.solve_times.append(float(msg.solve_time))
         del self._waiting[k]
-        decision = self.core.answer(k, zeta, ok=ok, reason=msg.message or f"status {msg.status}")
+        decision = self.core.answer(k, zeta, ok=ok, reason=msg.message or f"status {msg.status}", states=states)
         if decision.source != SOURCE_MPC:
             self.get_logger().warning(f"instance {k}: fallback ({decision.reason})", throttle_duration_sec=2.0)
         self._decide(decision)
+
+    def _publish_structure(self, structure: QPStructure | SeparateHandshake) -> None:
+        if isinstance(structure, SeparateHandshake):
+            self._handshake_pub.publish(handshake_to_msg(structure, self.core.N))
+        else:
+            self._structure_pub.publish(structure_to_msg(structure, self.core.N))
 
     def _check_deadlines(self) -> None:
         if not self._active or self.core is None:

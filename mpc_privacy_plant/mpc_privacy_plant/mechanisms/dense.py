@@ -26,6 +26,7 @@ Cloud-visible data are :class:`QPStructure` (once per key epoch) and :class:`QPI
 from __future__ import annotations
 
 import logging
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
@@ -285,8 +286,9 @@ class DenseMechanism:
                 R, r = np.eye(nv), np.zeros(nv)
             perm = random_permutation(c, self._rng) if self.variant.permute else None
             key = DenseKey(epoch, R, r, perm)
-            digest = DenseKey(0, R, r, perm).digest()
-            if digest not in self._digests or not (self.variant.affine or (self.variant.permute and c > 1)):
+            digest = key.digest()
+            trivial = not (self.variant.affine or (self.variant.permute and c > 1))  # nothing random to renew
+            if digest not in self._digests or trivial:
                 self._digests.add(digest)
                 return key
         raise KeyGenerationError("could not draw a key that differs from every earlier key")
@@ -297,8 +299,6 @@ class DenseMechanism:
         Computes ``H̃ = RᵀHR``, ``G̃ = PGR`` and the per-epoch parts of ``f̃`` and ``ẽ``
         (eq:gen_trans_param). The previous epochs stay available for late answers.
         """
-        import time
-
         t0 = time.perf_counter()
         epoch = self._next_epoch
         self._next_epoch += 1

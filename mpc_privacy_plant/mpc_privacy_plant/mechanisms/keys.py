@@ -203,6 +203,7 @@ def random_permutation(size: int, rng: np.random.Generator) -> NDArray[np.int64]
 def _frozen(a: Array | None) -> Array | None:
     if a is None:
         return None
+    a = np.asarray(a)
     out = np.array(a, dtype=np.float64 if a.dtype.kind == "f" else a.dtype, copy=True)
     out.flags.writeable = False
     return out
