@@ -48,9 +48,9 @@ def test_three_processes_close_the_loop(ros_context):
             f"{len(inputs)} inputs; stderr: " + " | ".join(
                 p.stderr.read1(4000).decode(errors="replace") if p.poll() is not None else "" for p in procs))
         assert [m.step for m in inputs[:40]] == list(range(40))
-        assert all(m.source == ControlInput.SOURCE_MPC for m in inputs[:40])
+        assert [m.source for m in inputs[:40]] == [ControlInput.SOURCE_MPC] * 40
         assert structures and structures[0].mechanism == "affine_permuted" and structures[0].horizon == 10
-        assert all(p.poll() is None for p in procs)
+        assert [p.poll() for p in procs] == [None, None, None]
     finally:
         for p in procs:
             if p.poll() is None:

@@ -118,6 +118,11 @@ class ProxyCore:
             self._published_epoch = instance.epoch
         return structure, instance
 
+    def publish_initial_structure(self) -> QPStructure | SeparateHandshake:
+        """The structure of the current epoch, to publish before the first instance (marks it sent)."""
+        self._published_epoch = self.mechanism.epoch
+        return self.current_structure()
+
     def current_structure(self) -> QPStructure | SeparateHandshake:
         """The structure (or handshake) of the current key epoch, e.g. to publish again for a
         restarted cloud."""
