@@ -21,7 +21,7 @@ PKG_SOURCES := $(shell find mpc_privacy_msgs mpc_privacy_cloud mpc_privacy_plant
 	\( -name '*.msg' -o -name CMakeLists.txt -o -name package.xml -o -name setup.py -o -name setup.cfg \
 	   -o -path '*/config/*.yaml' -o -path '*/launch/*.py' -o -path '*/resource/*' \) -type f 2>/dev/null)
 
-.PHONY: setup test lint demo bench figures clean distclean
+.PHONY: setup test lint demo bench rekey-study figures clean distclean
 
 setup: $(STAMP_BUILD)
 
@@ -54,7 +54,11 @@ demo: setup
 	$(VENV)/bin/mpc-privacy session --out runs/demo
 
 bench: setup
+	$(VPY) -m pip install --quiet --disable-pip-version-check -r requirements/bench.txt
 	$(VENV)/bin/mpc-privacy bench --out runs/bench.json
+
+rekey-study: setup
+	$(VENV)/bin/mpc-privacy rekey-study --out runs/rekey_study.json
 
 figures: setup
 	$(VENV)/bin/mpc-privacy figures --out runs/figures

@@ -51,14 +51,19 @@ def test_sigkilled_recorder_leaves_a_readable_prefix(tmp_path):
     watcher = threading.Thread(target=kill_when_a_chunk_is_on_disk, daemon=True)
     watcher.start()
     time.sleep(1.0)  # let the recorder discover the session's publishers
-    summary = run_session(SessionConfig(mechanism="affine_permuted", horizon=50, steps=500, seed=2,
-                                        domain_id=TEST_DOMAIN_ID, progress=False, record=False,
-                                        eavesdrop=False), tmp_path / "session")
+    try:
+        summary = run_session(SessionConfig(mechanism="affine_permuted", horizon=50, steps=500, seed=2,
+                                            domain_id=TEST_DOMAIN_ID, progress=False, record=False,
+                                            eavesdrop=False), tmp_path / "session")
+    finally:
+        if recorder.poll() is None and not killed.is_set():
+            killed.set()
+            watcher.join(timeout=5)
+            if recorder.poll() is None:
+                os.killpg(recorder.pid, signal.SIGKILL)
+                recorder.wait(timeout=10)
+                pytest.fail("the recorder wrote no complete chunk during the session")
     watcher.join(timeout=5)
-    if not killed.is_set():
-        killed.set()
-        os.killpg(recorder.pid, signal.SIGKILL)
-        pytest.fail("the recorder wrote no complete chunk during the session")
     recorder.wait(timeout=10)
     assert recorder.returncode == -signal.SIGKILL
     assert not (bag / "metadata.yaml").exists()

@@ -38,12 +38,13 @@ def test_three_processes_close_the_loop(ros_context):
     executor.add_node(node)
     inputs: list[ControlInput] = []
     structures: list[QPStructure] = []
-    node.create_subscription(ControlInput, topics.PLANT_CONTROL, inputs.append, topics.stream_qos())
+    watch = node.create_subscription(ControlInput, topics.PLANT_CONTROL, inputs.append, topics.stream_qos())
     node.create_subscription(QPStructure, topics.QP_STRUCTURE, structures.append, topics.structure_qos())
-    procs = [_start("mpc_privacy_cloud", "cloud"),
-             _start("mpc_privacy_plant", "proxy", "horizon:=10"),
-             _start("mpc_privacy_plant", "plant", "steps:=40")]
+    procs = [_start("mpc_privacy_cloud", "cloud"), _start("mpc_privacy_plant", "proxy", "horizon:=10")]
     try:
+        # The watcher must see the proxy's inputs from step 0: start the plant once it has matched.
+        assert spin_until(executor, lambda: watch.get_publisher_count() > 0, timeout=60.0)
+        procs.append(_start("mpc_privacy_plant", "plant", "steps:=40"))
         assert spin_until(executor, lambda: len(inputs) >= 40, timeout=90.0), (
             f"{len(inputs)} inputs; stderr: " + " | ".join(
                 p.stderr.read1(4000).decode(errors="replace") if p.poll() is not None else "" for p in procs))

@@ -8,6 +8,7 @@ from conftest import TEST_DOMAIN_ID
 
 from mpc_privacy_attack.analyze import analyze_bag
 from mpc_privacy_attack.bag import read_session
+from mpc_privacy_attack.live import EXACT_SPECTRUM_INSTANCES
 from mpc_privacy_attack.session import SessionConfig, run_session
 from mpc_privacy_cloud import topics
 from mpc_privacy_plant.closed_loop import run_closed_loop
@@ -80,12 +81,12 @@ def test_eavesdropper_equals_the_library_attack_on_the_same_data(tmp_path, model
     live = {}
     for rec in data.estimates:
         live.setdefault(rec["attack"], []).append(rec)
-    # Exact spectrum (issue 9) from the first three instances of the epoch.
+    # Exact spectrum (issue 9) from the first instances of the epoch.
     s = data.structures[0]
     N = s["horizon"]
     m = s["H"].shape[0] // N
     p = s["G"].shape[0] // (2 * N) - m
-    lib = exact_spectrum_attack(s["G"], [i["e"] for i in data.instances[:3]], m=m, p=p, N=N)
+    lib = exact_spectrum_attack(s["G"], [i["e"] for i in data.instances[:EXACT_SPECTRUM_INSTANCES]], m=m, p=p, N=N)
     live_exact = live["exact_spectrum"][-1]
     assert np.array_equal(np.sort_complex(live_exact["eig"]), np.sort_complex(lib.estimates["eigenvalues"]))
     # The spectrum it claims is the plant's, up to the global sign (relative error ~1e-12 here).

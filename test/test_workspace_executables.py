@@ -73,3 +73,23 @@ def test_an_executable_starts_and_stops_on_sigint():
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+@pytest.mark.ros
+def test_recorder_closes_its_bag_on_sigterm(tmp_path):
+    bag = tmp_path / "bag"
+    proc = subprocess.Popen([str(_executable("mpc_privacy_attack", "recorder")), "--ros-args", "-p",
+                             f"bag_path:={bag}"], env=dict(os.environ), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not any(bag.glob("*.mcap")):
+            time.sleep(0.05)
+        time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert (bag / "metadata.yaml").is_file()  # closed cleanly: the bag is complete

@@ -5,6 +5,7 @@
   mpc-privacy analyze  BAG --out DIR [--truth FILE|default]
   mpc-privacy figures  --out DIR [--quick]
   mpc-privacy bench    --out FILE [--quick]
+  mpc-privacy rekey-study --out FILE [--quick]
 
 Every command that starts ROS nodes confines DDS discovery to this host
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set otherwise) and uses a domain of its own.
@@ -82,6 +83,16 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rekey_study(args: argparse.Namespace) -> int:
+    from mpc_privacy_attack.rekey_study import format_table, run_rekey_study
+
+    result = run_rekey_study(quick=args.quick)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2, default=str))
+    print(format_table(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpc-privacy``."""
     parser = argparse.ArgumentParser(prog="mpc-privacy", description=__doc__.split("\n\n")[0])
@@ -113,6 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True)
     b.add_argument("--quick", action="store_true")
     b.set_defaults(func=_bench)
+    r = sub.add_parser("rekey-study", help="what time-varying keys defend, and what they cost (issue 9)")
+    r.add_argument("--out", required=True)
+    r.add_argument("--quick", action="store_true")
+    r.set_defaults(func=_rekey_study)
     return parser
 
 

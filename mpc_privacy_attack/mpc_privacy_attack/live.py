@@ -45,10 +45,13 @@ from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_
 
 Array = NDArray[np.float64]
 
-EXACT_SPECTRUM_INSTANCES = 3  # instances of one key epoch the exact-spectrum attack waits for
+EXACT_SPECTRUM_INSTANCES = 2  # instances of one key epoch the exact-spectrum attack needs (two states)
 #: Theorem 6 instances after which its (approximate) spectrum fixes the exact attack's global sign:
 #: its eigenvalue error is a few per cent, far below the distance 2|λ| between λ and −λ.
 SIGN_REFERENCE_INSTANCES = 20
+#: Complete (instance, answer) pairs waited for beyond a missing one before Theorem 6 restarts.
+GAP_PATIENCE = 5
+MAX_ORPHANS = 1000
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,7 @@ class _Epoch:
     theorem6: Theorem6Stream | None = None
     theorem3: Theorem3Stream | None = None
     last_paired: int | None = None
+    solutions: dict[int, dict[str, Any]] = field(default_factory=dict)  # answers not yet paired
 
 
 class EavesdropperCore:
@@ -103,6 +107,9 @@ class EavesdropperCore:
         self.refusals: dict[str, str] = {}
         self.instances_seen = 0
         self._handshakes: set[tuple[str, int]] = set()
+        # Traffic of an epoch whose structure has not arrived yet (a transient_local structure can
+        # be delivered after the first instances): replayed in arrival order once it arrives.
+        self._orphans: list[tuple[str, dict[str, Any]]] = []
 
     # -- dimensions from the public structure -----------------------------------------
     @staticmethod
@@ -139,7 +146,16 @@ class EavesdropperCore:
                 self.refusals["theorem3"] = str(exc)
         if mech.startswith("affine_permuted"):
             ep.theorem6 = Theorem6Stream(reg=self.theorem6_reg, n=self.n)
+        orphans = [o for o in self._orphans if int(o[1]["epoch"]) == epoch]
+        self._orphans = [o for o in self._orphans if int(o[1]["epoch"]) != epoch]
+        for kind, view in orphans:
+            out.extend(self.on_instance(view) if kind == "instance" else self.on_solution(view))
         return out
+
+    def _orphan(self, kind: str, view: dict[str, Any]) -> list[Estimate]:
+        if len(self._orphans) < MAX_ORPHANS and int(view["epoch"]) > max(self._epochs, default=-1):
+            self._orphans.append((kind, view))
+        return []
 
     def on_handshake(self, view: dict[str, Any]) -> list[Estimate]:
         """A separate-form handshake (Section 3): Theorem 1, Corollaries 1–2 or the polynomial
@@ -180,7 +196,7 @@ class EavesdropperCore:
         """An instance sent to the cloud."""
         ep = self._epochs.get(int(instance["epoch"]))
         if ep is None:
-            return []
+            return self._orphan("instance", instance)
         k = int(instance["instance"])
         if k in ep.instances:
             return []  # duplicate
@@ -198,6 +214,8 @@ class EavesdropperCore:
                 self.refusals["theorem3"] = str(exc)
             else:
                 out.append(self._publish("theorem3", mech, res, len(ep.order), k))
+        if ep.theorem6 is not None and ep.solutions:
+            out.extend(self._advance_theorem6(ep))
         uses_exact = mech in ("permuted", "dense_permuted", "affine") or mech.startswith("affine_permuted")
         if uses_exact and not ep.exact_done and len(ep.order) >= EXACT_SPECTRUM_INSTANCES and p > 0:
             ep.exact_done = True
@@ -212,36 +230,57 @@ class EavesdropperCore:
     def on_solution(self, solution: dict[str, Any]) -> list[Estimate]:
         """The cloud's answer ζ*_i (status 0/1 = solved)."""
         ep = self._epochs.get(int(solution["epoch"]))
-        if ep is None or ep.theorem6 is None or int(solution["status"]) not in (0, 1):
+        if ep is None:
+            return self._orphan("solution", solution)
+        if ep.theorem6 is None or int(solution["status"]) not in (0, 1):
             return []
         k = int(solution["instance"])
-        inst = ep.instances.get(k)
-        if inst is None or (ep.last_paired is not None and k <= ep.last_paired):
+        if (ep.last_paired is not None and k <= ep.last_paired) or k in ep.solutions:
             return []
-        if ep.last_paired is not None and k != ep.last_paired + 1:
-            # a gap breaks the δ-dynamics eq:delta_system: restart the pairing
-            ep.theorem6 = Theorem6Stream(reg=self.theorem6_reg, n=self.n)
-        ep.last_paired = k
-        try:
-            ep.theorem6.update(inst["f"], solution["zeta"])
-            res = ep.theorem6.estimate()
-        except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
-            self.refusals["theorem6"] = str(exc)
-            return []
-        out = [self._publish("theorem6", ep.structure["mechanism"], res, ep.theorem6.count, k)]
-        if (ep.exact_done and not ep.sign_resolved and ep.theorem6.count >= SIGN_REFERENCE_INSTANCES
+        ep.solutions[k] = solution
+        return self._advance_theorem6(ep)
+
+    def _advance_theorem6(self, ep: _Epoch) -> list[Estimate]:
+        """Feed Theorem 6 the (f̃_i, ζ*_i) pairs in instance order, whatever order the two topics
+        arrived in; a missing pair (a lost answer) restarts the stream, since it breaks the
+        δ-dynamics eq:delta_system."""
+        out: list[Estimate] = []
+        while True:
+            ready = sorted(k for k in ep.solutions if k in ep.instances)
+            if not ready:
+                return out
+            k = ready[0]
+            expected = None if ep.last_paired is None else ep.last_paired + 1
+            if expected is not None and k != expected:
+                if expected in ep.solutions or len(ready) < GAP_PATIENCE:
+                    return out  # the missing instance or answer may still arrive
+                ep.theorem6 = Theorem6Stream(reg=self.theorem6_reg, n=self.n)
+            solution = ep.solutions.pop(k)
+            ep.last_paired = k
+            try:
+                ep.theorem6.update(ep.instances[k]["f"], solution["zeta"])
+                res = ep.theorem6.estimate()
+            except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
+                self.refusals["theorem6"] = str(exc)
+                continue
+            out.append(self._publish("theorem6", ep.structure["mechanism"], res, ep.theorem6.count, k))
+            out.extend(self._resolve_sign(ep, res))
+
+    def _resolve_sign(self, ep: _Epoch, res: AttackResult) -> list[Estimate]:
+        """The exact attack leaves a global sign open; Theorem 6's approximate spectrum fixes it."""
+        if not (ep.exact_done and not ep.sign_resolved and ep.theorem6.count >= SIGN_REFERENCE_INSTANCES
                 and "exact_spectrum" in self.latest):
-            # The exact attack leaves a global sign open; Theorem 6's approximate spectrum fixes it.
-            ep.sign_resolved = True
-            N, m, p = self.dimensions(ep.structure)
-            es = [ep.instances[i]["e"] for i in ep.order[:EXACT_SPECTRUM_INSTANCES]]
-            ref = res.estimates["eigenvalues"]
-            again = self._run("exact_spectrum", lambda: exact_spectrum_attack(
-                ep.structure["G"], es, m=m, p=p, N=N, n=self.n, sign_reference=ref))
-            if again is not None:
-                out.append(self._publish("exact_spectrum", ep.structure["mechanism"], again,
-                                         EXACT_SPECTRUM_INSTANCES, k, sign_ambiguous=False))
-        return out
+            return []
+        ep.sign_resolved = True
+        N, m, p = self.dimensions(ep.structure)
+        es = [ep.instances[i]["e"] for i in ep.order[:EXACT_SPECTRUM_INSTANCES]]
+        ref = res.estimates["eigenvalues"]
+        again = self._run("exact_spectrum", lambda: exact_spectrum_attack(
+            ep.structure["G"], es, m=m, p=p, N=N, n=self.n, sign_reference=ref))
+        if again is None:
+            return []
+        return [self._publish("exact_spectrum", ep.structure["mechanism"], again, EXACT_SPECTRUM_INSTANCES,
+                              ep.last_paired or 0, sign_ambiguous=False)]
 
     # -- helpers ----------------------------------------------------------------------
     def _run(self, name: str, attack) -> AttackResult | None:

@@ -51,7 +51,11 @@ class RecorderNode(Node):
         """Close the bag (idempotent)."""
         if not self.writer.closed:
             self.writer.close()
-            self.get_logger().info(f"bag closed: {dict(self.writer.counts)}")
+            text = f"bag closed: {dict(self.writer.counts)}"
+            if self.context.ok():
+                self.get_logger().info(text)
+            else:  # after a signal the context is gone, and so is /rosout
+                print(f"[recorder] {text}", file=sys.stderr)
 
 
 def main(args: list[str] | None = None) -> int:

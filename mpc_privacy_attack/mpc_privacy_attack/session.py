@@ -61,6 +61,24 @@ def pick_domain_id(requested: int | None) -> int:
     return random.SystemRandom().randint(1, 100)
 
 
+#: Topics that have a publisher from the start of a session (the proxy creates both structure publishers).
+_ALWAYS_PUBLISHED = ("/plant/state", "/plant/control", "/cloud/qp_structure", "/cloud/separate_handshake",
+                     "/cloud/qp_instance", "/cloud/qp_solution")
+
+
+def _wait_for_discovery(executor, nodes: list[Any], timeout: float) -> None:
+    """Spin until every subscription of ``nodes`` on a session topic has matched its publisher,
+    so that no node misses the first step (DDS discovery is asynchronous)."""
+    deadline = time.perf_counter() + timeout
+    while time.perf_counter() < deadline:
+        pending = [s.topic_name for n in nodes for s in n.subscriptions
+                   if s.topic_name in _ALWAYS_PUBLISHED and s.get_publisher_count() == 0]
+        if not pending:
+            return
+        executor.spin_once(timeout_sec=0.02)
+    raise TimeoutError(f"DDS discovery incomplete after {timeout} s: {sorted(set(pending))}")
+
+
 def _percentiles(values: list[float], scale: float = 1e3) -> dict[str, float | None]:
     if not values:
         return {"median": None, "p95": None}
@@ -97,7 +115,7 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
         def params(**kw: Any) -> list[Parameter]:
             return [Parameter(k, value=v) for k, v in kw.items()]
 
-        plant = PlantNode(model=model, context=ctx, parameter_overrides=params(
+        plant = PlantNode(model=model, context=ctx, autostart=False, parameter_overrides=params(
             steps=config.steps, mode="lockstep", deadline=max(2.0, 4 * config.solution_timeout)))
         proxy = ProxyNode(model=model, seed=config.seed, context=ctx, parameter_overrides=params(
             horizon=config.horizon, mechanism=config.mechanism, key_distribution=config.key_distribution,
@@ -131,6 +149,8 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
             executor.add_node(node)
         if config.late_join_step <= 0:
             join_observers()
+        _wait_for_discovery(executor, [n for n in nodes if n is not plant], timeout=30.0)
+        plant.start()
         start = time.perf_counter()
         last_report = 0
         outage = config.cloud_outage
@@ -183,17 +203,21 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
 def _solution_errors(model: PlantModel, N: int, states: list[np.ndarray], decisions) -> list[float]:
     """‖z*_transformed − z*_plain‖ / max(1, ‖z*_plain‖) for every step the proxy answered from the cloud."""
     from mpc_privacy_cloud.qp import ClarabelQPSolver
+    from mpc_privacy_plant.mechanisms.refine import KKTPolisher
 
     mpc = model.dense(N)
-    solver = ClarabelQPSolver(mpc.H, mpc.G)
+    solver = ClarabelQPSolver(mpc.H, mpc.G, eps=1e-10)
+    polisher = KKTPolisher(mpc.H, mpc.G)  # a certified reference: Clarabel alone is good to ~1e-6 here
     errors = []
     for decision in decisions:
         if decision.z is None or decision.step >= len(states):
             continue
         x = states[decision.step]
-        ref = solver.solve(mpc.linear_term(x), mpc.rhs(x))
+        q, b = mpc.linear_term(x), mpc.rhs(x)
+        ref = solver.solve(q, b)
         if ref.ok:
-            errors.append(float(np.linalg.norm(decision.z - ref.x) / max(1.0, np.linalg.norm(ref.x))))
+            z_ref = polisher.polish(ref.x, q, b).z
+            errors.append(float(np.linalg.norm(decision.z - z_ref) / max(1.0, np.linalg.norm(z_ref))))
     return errors
 
 

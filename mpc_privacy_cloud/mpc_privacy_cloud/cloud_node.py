@@ -9,6 +9,7 @@ and no message, however malformed, stops it.
 from __future__ import annotations
 
 import sys
+import time
 
 import numpy as np
 from rclpy.node import Node
@@ -54,6 +55,7 @@ class CloudNode(Node):
             "drop_fraction": (0.0, "fault injection for tests: ignore this fraction of instances (0 = none)",
                               fraction),
             "drop_seed": (0, "seed of the fault injection's draws", non_negative),
+            "structure_wait": (0.5, "seconds an instance may wait for the structure of its epoch", positive),
         })
         self._drop_rng = np.random.default_rng(self.params["drop_seed"])
         self.dropped: list[int] = []
@@ -69,6 +71,10 @@ class CloudNode(Node):
                                  topics.structure_qos())
         self.create_subscription(QPInstance, topics.QP_INSTANCE, self._on_instance, topics.stream_qos())
         self.rejected = 0
+        # Instances of an epoch whose structure has not arrived yet (the two topics are not ordered
+        # with respect to each other): answered as soon as it arrives, or after structure_wait.
+        self._early: list[tuple[float, object]] = []
+        self.create_timer(0.05, self._expire_early)
         self.get_logger().info(f"cloud node up (solver clarabel, eps={self.params['eps']:g})")
 
     def _warn(self, text: str) -> None:
@@ -89,6 +95,7 @@ class CloudNode(Node):
             return
         self.get_logger().info(f"structure of key epoch {msg.key_epoch}: {n} variables, "
                                f"{self.service.n_constraints} constraints")
+        self._release_early()
 
     def _on_handshake(self, msg) -> None:
         try:
@@ -99,9 +106,26 @@ class CloudNode(Node):
             return
         self.get_logger().info(f"separate-form handshake of key epoch {msg.key_epoch} ({msg.mechanism}): "
                                f"{handshake.n} transformed states, {handshake.m} inputs, N = {horizon}")
+        self._release_early()
 
-    def _on_instance(self, msg) -> None:
-        if self.params["drop_fraction"] > 0 and self._drop_rng.random() < self.params["drop_fraction"]:
+    def _release_early(self) -> None:
+        early, self._early = self._early, []
+        for _, msg in early:
+            self._on_instance(msg, wait=False)
+
+    def _expire_early(self) -> None:
+        now = time.monotonic()
+        if self._early and now - self._early[0][0] > self.params["structure_wait"]:
+            early, self._early = self._early, []
+            for _, msg in early:
+                self._on_instance(msg, wait=False)
+
+    def _on_instance(self, msg, wait: bool = True) -> None:
+        newer = self.service.key_epoch is None or int(msg.key_epoch) > self.service.key_epoch
+        if wait and newer and len(self._early) < 100:
+            self._early.append((time.monotonic(), msg))
+            return
+        if wait and self.params["drop_fraction"] > 0 and self._drop_rng.random() < self.params["drop_fraction"]:
             self.dropped.append(int(msg.instance))  # simulated loss on the plant–cloud link
             return
         try:

@@ -9,7 +9,6 @@ the Jazzy shutdown pattern of ros2/examples.
 from __future__ import annotations
 
 import os
-import signal
 from collections.abc import Callable, Sequence
 
 DISCOVERY_RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
@@ -26,9 +25,9 @@ def run_node(factory: Callable[[], object], args: Sequence[str] | None = None) -
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
+    # rclpy's own handlers (SignalHandlerOptions.ALL) turn SIGINT and SIGTERM into a clean shutdown:
+    # spin() ends, and the finally below closes what the node holds (the recorder's bag).
     rclpy.init(args=list(args) if args is not None else None)
-    # SIGTERM behaves like SIGINT: a clean shutdown (the recorder must close its bag).
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     node = None
     try:
         node = factory()

@@ -42,7 +42,7 @@ class PlantLog:
 class PlantNode(Node):
     """Simulated LTI plant (eq:lin_sys with the scenario's input disturbance)."""
 
-    def __init__(self, name: str = "plant", *, model=None, **kwargs) -> None:
+    def __init__(self, name: str = "plant", *, model=None, autostart: bool = True, **kwargs) -> None:
         super().__init__(name, **kwargs)
         self.params = ParameterSet(self, {
             "model_file": ("", "YAML model file ('' = the built-in quadruple tank)", None),
@@ -67,6 +67,7 @@ class PlantNode(Node):
         self._inputs: dict[int, tuple[np.ndarray, int]] = {}
         self._published_at: float | None = None
         self._started = False
+        self._may_start = autostart
         self.done = False
         mode = self.params["mode"]
         period = model.Ts / self.params["time_scale"] if mode == "realtime" else 0.005
@@ -123,6 +124,10 @@ class PlantNode(Node):
             return
         self._publish_state()
 
+    def start(self) -> None:
+        """Allow a plant created with ``autostart=False`` to publish its first state."""
+        self._may_start = True
+
     def _peers_ready(self) -> bool:
         return self._pub.get_subscription_count() > 0 and self._sub.get_publisher_count() > 0
 
@@ -130,7 +135,7 @@ class PlantNode(Node):
         if self.done:
             return
         if not self._started:
-            if self.params["wait_for_peers"] and not self._peers_ready():
+            if not self._may_start or (self.params["wait_for_peers"] and not self._peers_ready()):
                 return
             self._started = True
             self._publish_state()

@@ -87,7 +87,8 @@ class ProxyNode(LifecycleNode):
             "refine": (True, "polish answers on the plain problem (exact in floating point)", None),
             "solution_timeout": (1.0, "seconds to wait for the cloud before the fallback", positive),
             "seed_file": ("", "file holding the key seed ('' = OS entropy); never published", None),
-            "wait_for_cloud": (True, "serve the plant only once a cloud publishes solutions", None),
+            "wait_for_cloud": (True, "hold a state until a cloud publishes solutions (no early step is lost)",
+                               None),
         })
         self._model = model
         self._seed = seed
@@ -127,11 +128,14 @@ class ProxyNode(LifecycleNode):
                                                     topics.structure_qos())
         self._instance_pub = self.create_publisher(QPInstance, topics.QP_INSTANCE, topics.stream_qos())
         self._control_pub = self.create_publisher(ControlInput, topics.PLANT_CONTROL, topics.stream_qos())
-        self._state_msg_type = PlantState
         self._solution_sub = self.create_subscription(QPSolution, topics.QP_SOLUTION, self._on_solution,
                                                       topics.stream_qos())
-        self._subs = [self._solution_sub]
-        self._state_sub = None
+        self._subs = [
+            self._solution_sub,
+            self.create_subscription(PlantState, topics.PLANT_STATE, self._on_state, topics.stream_qos()),
+        ]
+        self._deferred_state = None
+        self._cloud_seen = False
         self._timer = self.create_timer(0.01, self._check_deadlines)
         self.get_logger().info(
             f"proxy configured: {self.params['mechanism']}, N={self.params['horizon']}, "
@@ -143,15 +147,12 @@ class ProxyNode(LifecycleNode):
         self._publish_structure(self.core.publish_initial_structure())
         return TransitionCallbackReturn.SUCCESS
 
-    def _serve_plant_when_ready(self) -> None:
-        """Subscribe to the plant's state once a cloud is there (so no early step is lost)."""
-        if self._state_sub is not None:
-            return
-        if self.params["wait_for_cloud"] and self._solution_sub.get_publisher_count() == 0:
-            return
-        self._state_sub = self.create_subscription(self._state_msg_type, topics.PLANT_STATE, self._on_state,
-                                                   topics.stream_qos())
-        self._subs.append(self._state_sub)
+    def _cloud_present(self) -> bool:
+        """At start-up: has a cloud matched? (Later outages are handled by the fallback, not by waiting.)"""
+        if self._cloud_seen or not self.params["wait_for_cloud"]:
+            return True
+        self._cloud_seen = self._solution_sub.get_publisher_count() > 0
+        return self._cloud_seen
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         self._active = False
@@ -179,13 +180,18 @@ class ProxyNode(LifecycleNode):
             self.destroy_timer(self._timer)
             del self._timer
         self._subs = []
-        self._state_sub = None
+        self._deferred_state = None
 
     # -- traffic --------------------------------------------------------------------
     def _on_state(self, msg) -> None:
         if not self._active or self.core is None:
             return
+        if not self._cloud_present():  # no cloud matched yet: answer this state once one is
+            self._deferred_state = msg
+            return
         k = int(msg.step)
+        if k in self._waiting:
+            return  # a repeated state of a step already sent to the cloud
         try:
             x = vector_from_msg(msg.x, "x", size=self.core.model.n)
         except MessageError as exc:
@@ -237,7 +243,9 @@ class ProxyNode(LifecycleNode):
     def _check_deadlines(self) -> None:
         if not self._active or self.core is None:
             return
-        self._serve_plant_when_ready()
+        if self._deferred_state is not None and self._cloud_present():
+            msg, self._deferred_state = self._deferred_state, None
+            self._on_state(msg)
         now = time.perf_counter()
         for k, since in list(self._waiting.items()):
             if now - since > self.params["solution_timeout"]:

@@ -1,0 +1,103 @@
+"""Bad input at the receivers, category by category (issue 7): each is refused with a status or a
+reason, and nothing the plant relies on changes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpc_privacy_cloud.qp import QPStatus
+from mpc_privacy_cloud.service import CloudService, StructureError
+from mpc_privacy_plant.models import load_model
+from mpc_privacy_plant.plant_sim import PlantSimulator
+from mpc_privacy_plant.proxy_core import SOURCE_FALLBACK, SOURCE_MPC, ProxyCore
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model()
+
+
+def test_unbounded_qp_is_reported_not_solved():
+    service = CloudService()
+    service.set_structure(0, np.diag([1.0, 0.0]), np.zeros((0, 2)))  # PSD, flat along e2
+    answer = service.solve(1, 0, np.array([0.0, 1.0]), np.zeros(0))
+    assert answer.status is QPStatus.DUAL_INFEASIBLE and answer.zeta.size == 0
+
+
+def test_structure_with_nan_or_wrong_shapes_is_refused():
+    service = CloudService()
+    with pytest.raises(StructureError, match="NaN"):
+        service.set_structure(0, np.array([[1.0, np.nan], [np.nan, 1.0]]), np.zeros((0, 2)))
+    with pytest.raises(StructureError, match="square"):
+        service.set_structure(0, np.ones((2, 3)), np.zeros((0, 3)))
+    with pytest.raises(StructureError, match="W and O"):
+        service.set_structure(0, np.eye(2), np.eye(2), W=np.ones(2))
+    assert not service.ready
+
+
+def test_proxy_answers_stale_duplicate_and_reordered_solutions_safely(model):
+    proxy = ProxyCore(model, 5, "affine_permuted", seed=4)
+    x = np.array([1.0, -1.0, 0.5, 0.2])
+    structure, inst = proxy.request(0, x)
+    assert structure is not None
+    from mpc_privacy_cloud.service import CloudService
+
+    cloud = CloudService()
+    cloud.set_structure(structure.epoch, structure.H, structure.G)
+    good = cloud.solve(0, inst.epoch, inst.f, inst.e)
+    assert good.ok
+    # an answer for an instance that was never issued
+    unknown = proxy.answer(7, good.zeta)
+    assert unknown.source == SOURCE_FALLBACK and "unknown" in unknown.reason
+    # the real answer, then the same answer again (duplicated) and an old one (reordered)
+    first = proxy.answer(0, good.zeta)
+    assert first.source == SOURCE_MPC
+    again = proxy.answer(0, good.zeta)
+    assert again.source == SOURCE_FALLBACK
+    # a wrongly sized and a non-finite answer
+    proxy.request(1, x)
+    assert proxy.answer(1, good.zeta[:-1]).source == SOURCE_FALLBACK
+    bad = good.zeta.copy()
+    bad[3] = np.inf
+    assert proxy.answer(1, bad).source == SOURCE_FALLBACK
+    # an answer that is finite but wrong: either refused, or repaired by the proxy's polish into the
+    # certified optimum of the plain problem (the active-set polish may converge from a bad start)
+    wrong = proxy.answer(1, good.zeta * 1e3)
+    if wrong.source == SOURCE_MPC:
+        from mpc_privacy_cloud.qp import ClarabelQPSolver
+        from mpc_privacy_plant.mechanisms.refine import KKTPolisher
+
+        mpc = model.dense(5)
+        q, b = mpc.linear_term(x), mpc.rhs(x)
+        ref = KKTPolisher(mpc.H, mpc.G).polish(ClarabelQPSolver(mpc.H, mpc.G).solve(q, b).x, q, b)
+        assert ref.refined
+        # both are certified KKT points of the same strictly convex QP (cond H ≈ 1.4): equal to rounding
+        assert np.max(np.abs(wrong.z - ref.z)) < 1e-9
+    for d in (unknown, first, again, wrong):
+        assert np.all(d.u >= model.u_min) and np.all(d.u <= model.u_max) and np.isfinite(d.u).all()
+    assert proxy.counters.decisions[SOURCE_FALLBACK] == 4 + (wrong.source == SOURCE_FALLBACK)
+
+
+def test_cloud_instance_of_a_stale_epoch_is_refused(model):
+    proxy = ProxyCore(model, 5, "affine_permuted_rekeyed", rekey_every=1, seed=2)
+    x = np.zeros(4)
+    s0, i0 = proxy.request(0, x)
+    cloud = CloudService()
+    cloud.set_structure(s0.epoch, s0.H, s0.G)
+    s1, i1 = proxy.request(1, x)
+    assert s1 is not None and s1.epoch != s0.epoch
+    answer = cloud.solve(1, i1.epoch, i1.f, i1.e)  # the cloud still has epoch 0
+    assert answer.status == "no_structure"
+    cloud.set_structure(s1.epoch, s1.H, s1.G)
+    stale = cloud.solve(0, i0.epoch, i0.f, i0.e)  # an instance of the old epoch, late
+    assert stale.status == "no_structure"
+
+
+def test_plant_never_applies_nan_or_out_of_bounds(model):
+    sim = PlantSimulator(model)
+    for u in ([np.nan, 0.0], [0.0, np.inf], [1.5, 0.0], [0.0], [0.0, 0.0, 0.0]):
+        applied, reason = sim.admissible(u)
+        assert applied is None and reason
+    applied, _ = sim.admissible([1.0 + 1e-9, -1.0 - 1e-9])  # rounding at the bound is clipped
+    assert np.array_equal(applied, [1.0, -1.0])
