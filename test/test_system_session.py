@@ -25,17 +25,25 @@ def model():
     return load_model()
 
 
-def _session(mechanism: str, tmp_path, **kw):
+def _session(mechanism: str, tmp_path, sent: dict | None = None, **kw):
     config = SessionConfig(mechanism=mechanism, horizon=HORIZON, steps=STEPS, seed=11,
                            domain_id=TEST_DOMAIN_ID, progress=False, **kw)
-    summary = run_session(config, tmp_path)
+
+    def keep(nodes):  # what the nodes sent, to compare with what the bag decodes to
+        if sent is not None:
+            sent["x"] = [x.copy() for x in nodes["plant"].log.x]
+            sent["u"] = [d.u.copy() for d in nodes["proxy"].decisions]
+            sent["structure"] = nodes["proxy"].core.current_structure()
+
+    summary = run_session(config, tmp_path, observer=keep)
     return summary, read_session(tmp_path / "bag")
 
 
 @pytest.mark.parametrize("mechanism", ["dense", "affine", "affine_permuted", "separate", "separate_lifted",
                                        "polynomial"])
 def test_session_matches_the_plain_closed_loop_and_records_everything(mechanism, tmp_path, model):
-    summary, data = _session(mechanism, tmp_path)
+    sent: dict = {}
+    summary, data = _session(mechanism, tmp_path, sent)
     assert summary["steps"] == STEPS
     assert summary["fallbacks"] == 0
     assert summary["constraint_violations"] == 0
@@ -59,12 +67,17 @@ def test_session_matches_the_plain_closed_loop_and_records_everything(mechanism,
     assert data.counts.get(topics.SEPARATE_HANDSHAKE if separate else topics.QP_STRUCTURE, 0) == 1
     assert topics.QP_STRUCTURE not in data.counts if separate else topics.SEPARATE_HANDSHAKE not in data.counts
     assert data.counts.get(topics.ATTACK_ESTIMATE, 0) >= 1
-    # ... and decodes to the arrays that were sent.
+    # ... and decodes to exactly the arrays that were sent (bit for bit: CDR stores float64 as is).
+    assert np.array_equal(np.array([s["x"] for s in data.states]), np.array(sent["x"][:STEPS]))
+    assert np.array_equal(u_bag, np.array(sent["u"]))
     if separate:
-        assert data.handshakes[0]["handshake"].mechanism == mechanism
-        assert all(i["x0"].size == data.handshakes[0]["handshake"].n for i in data.instances)
+        hs = data.handshakes[0]["handshake"]
+        assert hs.mechanism == mechanism
+        for name in ("A", "B", "C", "M", "P", "Ex", "Eu", "lo", "hi", "Cy", "y_lo", "y_hi"):
+            assert np.array_equal(getattr(hs, name), getattr(sent["structure"], name)), name
     else:
-        assert data.structures[0]["H"].shape == model.dense(HORIZON).H.shape
+        assert np.array_equal(data.structures[0]["H"], sent["structure"].H)
+        assert np.array_equal(data.structures[0]["G"], sent["structure"].G)
     steps = [s["step"] for s in data.states]
     assert steps == list(range(STEPS))
 

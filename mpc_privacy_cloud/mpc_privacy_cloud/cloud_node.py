@@ -16,7 +16,7 @@ from rclpy.node import Node
 
 from mpc_privacy_cloud import topics
 from mpc_privacy_cloud.msg_convert import MessageError, handshake_from_msg, matrix_from_msg, vector_from_msg
-from mpc_privacy_cloud.qp import QPStatus
+from mpc_privacy_cloud.qp import QP_BACKENDS, QPStatus
 from mpc_privacy_cloud.ros_main import run_node
 from mpc_privacy_cloud.ros_params import ParameterSet, fraction, non_negative, one_of, positive
 from mpc_privacy_cloud.service import NO_STRUCTURE, CloudAnswer, CloudService, StructureError
@@ -48,8 +48,11 @@ class CloudNode(Node):
     def __init__(self, name: str = "cloud", **kwargs) -> None:
         super().__init__(name, **kwargs)
         self.params = ParameterSet(self, {
-            "eps": (1e-9, "Clarabel gap/feasibility tolerance", positive),
-            "max_iter": (200, "Clarabel iteration limit", positive),
+            "solver": ("clarabel", "QP back-end: clarabel (interior point) | daqp (dual active set, needs H ≻ 0)",
+                       one_of(*QP_BACKENDS)),
+            "eps": (1e-9, "Clarabel gap/feasibility tolerance (DAQP: primal feasibility tolerance)", positive),
+            "max_iter": (200, "iteration limit (Clarabel: interior-point iterations; DAQP: working-set changes)",
+                         positive),
             "time_budget": (0.0, "seconds per solve (0 = no limit)", non_negative),
             "direct_solve_method": ("qdldl", "Clarabel's LDL back-end", one_of("qdldl", "faer")),
             "drop_fraction": (0.0, "fault injection for tests: ignore this fraction of instances (0 = none)",
@@ -62,7 +65,8 @@ class CloudNode(Node):
         budget = self.params["time_budget"]
         self.service = CloudService(eps=self.params["eps"], max_iter=self.params["max_iter"],
                                     time_limit=budget if budget > 0 else None,
-                                    direct_solve_method=self.params["direct_solve_method"])
+                                    direct_solve_method=self.params["direct_solve_method"],
+                                    backend=self.params["solver"])
         from mpc_privacy_msgs.msg import QPInstance, QPSolution, QPStructure, SeparateHandshake
 
         self._pub = self.create_publisher(QPSolution, topics.QP_SOLUTION, topics.stream_qos())
@@ -75,7 +79,7 @@ class CloudNode(Node):
         # with respect to each other): answered as soon as it arrives, or after structure_wait.
         self._early: list[tuple[float, object]] = []
         self.create_timer(0.05, self._expire_early)
-        self.get_logger().info(f"cloud node up (solver clarabel, eps={self.params['eps']:g})")
+        self.get_logger().info(f"cloud node up (solver {self.params['solver']}, eps={self.params['eps']:g})")
 
     def _warn(self, text: str) -> None:
         self.rejected += 1
@@ -94,7 +98,10 @@ class CloudNode(Node):
             self._warn(f"rejected QP structure of epoch {msg.key_epoch}: {exc}")
             return
         self.get_logger().info(f"structure of key epoch {msg.key_epoch}: {n} variables, "
-                               f"{self.service.n_constraints} constraints")
+                               f"{self.service.n_constraints} constraints, solver {self.service.active_backend}")
+        if self.service.fallback_reason:
+            self.get_logger().warning(f"epoch {msg.key_epoch}: {self.params['solver']} refused the structure "
+                                      f"({self.service.fallback_reason}); solving it with clarabel")
         self._release_early()
 
     def _on_handshake(self, msg) -> None:
@@ -114,11 +121,9 @@ class CloudNode(Node):
             self._on_instance(msg, wait=False)
 
     def _expire_early(self) -> None:
-        now = time.monotonic()
-        if self._early and now - self._early[0][0] > self.params["structure_wait"]:
-            early, self._early = self._early, []
-            for _, msg in early:
-                self._on_instance(msg, wait=False)
+        """Answer held instances whose structure did not come in time (NO_STRUCTURE, the proxy resends)."""
+        if self._early and time.monotonic() - self._early[0][0] > self.params["structure_wait"]:
+            self._release_early()
 
     def _on_instance(self, msg, wait: bool = True) -> None:
         newer = self.service.key_epoch is None or int(msg.key_epoch) > self.service.key_epoch
@@ -134,7 +139,7 @@ class CloudNode(Node):
             x0 = vector_from_msg(msg.x0, "x0")
         except MessageError as exc:
             answer = CloudAnswer(int(msg.instance), int(msg.key_epoch), QPStatus.INVALID_INPUT,
-                                 message=str(exc))
+                                 message=str(exc), solver=self.service.active_backend)
         else:
             if self.service.separate and not f.size:
                 answer = self.service.solve_separate(int(msg.instance), int(msg.key_epoch), x0)
