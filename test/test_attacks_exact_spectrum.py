@@ -233,21 +233,104 @@ def test_structural_zeros_in_cb():
         assert spectrum_error(np.linalg.eigvals(A), res.estimates["eigenvalues"]) < SPEC_TOL
 
 
-def test_refuses_single_instance(tank):
+@pytest.mark.parametrize("N", [5, 20, 50])
+def test_quadruple_tank_spectrum_from_one_instance(tank, N):
+    # Per-instance keys do not help: ẽ_a + ẽ_b of a ± pair is the box width (u: 2, y: 4 for the
+    # tank), so one instance splits inputs from outputs. With m = p the count N·m fits both width
+    # classes; the swapped split reads 𝓖⁻¹ and is realised only at order n + m (or not exactly).
+    rng = np.random.default_rng(200 + N)
+    Gt, es, _ = transformed(tank.A, tank.B, tank.C, N, rng, u_max=tank.u_max, y_max=tank.y_max, instances=1)
+    res = exact_spectrum_attack(Gt, es, N=N, n=4)
+    assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
+    assert res.diagnostics["instances"] == 1
+    assert res.diagnostics["separated_by"] == "bound_width+structure"
+    assert res.diagnostics["width_splits"] == 2 and res.diagnostics["fitting_split_orders"] == [4]
+    assert np.allclose(np.sort(res.estimates["u_range"]), 2.0) and np.allclose(res.estimates["y_range"], 4.0)
+
+
+def test_quadruple_tank_one_instance_order_unknown(tank):
+    # Without n both splits realise exactly; the true one has the least order (n = 4 < n + m = 6).
+    rng = np.random.default_rng(21)
+    Gt, es, _ = transformed(tank.A, tank.B, tank.C, 20, rng, u_max=tank.u_max, y_max=tank.y_max, instances=1)
+    res = exact_spectrum_attack(Gt, es, N=20)
+    assert res.diagnostics["fitting_split_orders"] == [4, 6]
+    assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
+
+
+@pytest.mark.parametrize(("m", "p"), [(1, 1), (1, 2), (2, 1), (2, 2), (2, 3), (3, 2)])
+def test_random_mimo_spectrum_from_one_instance(m, p):
+    # Channel widths all distinct (inputs in [1, 3], outputs in [4, 10]): each width class holds
+    # exactly N pairs; the splits with m input channels are checked by structure.
+    rng = np.random.default_rng(3000 + 10 * m + p)
+    tested = 0
+    for n in (int(rng.integers(1, 4)), int(rng.integers(4, 7))):
+        model = random_stable_model(n, m, p, rng=rng)
+        lam = np.linalg.eigvals(model.A)
+        for N in sorted({2 * n + 1, 20, 40}):
+            if hankel_ratio(model.A, model.B, model.C, N, n) < MIN_HANKEL_RATIO:
+                continue  # identification itself is ill-conditioned; not the attack's concern
+            u_max = 0.5 + rng.permutation(m) + rng.uniform(0.0, 0.5, m)
+            y_max = 2.0 + rng.permutation(p) + rng.uniform(0.0, 0.5, p)
+            Gt, es, _ = transformed(model.A, model.B, model.C, N, rng, u_max=u_max, y_max=y_max, instances=1)
+            res = exact_spectrum_attack(Gt, es, N=N, n=n)
+            err = spectrum_error(lam, res.estimates["eigenvalues"])
+            assert err < SPEC_TOL, (n, m, p, N, err)
+            assert res.diagnostics["separated_by"].startswith("bound_width")
+            assert np.allclose(np.sort(res.estimates["y_range"]), np.sort(2 * y_max), rtol=1e-9)
+            tested += 1
+    assert tested >= 2  # the conditioning filter must not empty the test
+
+
+def test_one_instance_with_repeated_widths():
+    # Two inputs of width 2, one of width 6, outputs of width 10: classes of 2N, N and 2N pairs;
+    # the unions with m = 3 input channels are {2, 6} and {6, 10}; the structure picks the first.
+    rng = np.random.default_rng(22)
+    model = random_stable_model(3, 3, 2, rng=rng)
+    Gt, es, _ = transformed(model.A, model.B, model.C, 12, rng, u_max=[1.0, 3.0, 1.0], y_max=[5.0, 5.0],
+                            instances=1)
+    res = exact_spectrum_attack(Gt, es, N=12, n=3)
+    assert res.diagnostics["width_classes"] == 3 and res.diagnostics["width_splits"] == 2
+    assert res.diagnostics["separated_by"] == "bound_width+structure"
+    assert spectrum_error(np.linalg.eigvals(model.A), res.estimates["eigenvalues"]) < SPEC_TOL
+    assert np.allclose(np.sort(res.estimates["u_range"]), [2.0, 2.0, 6.0])
+    # m = 1, p = 2 with equal output widths: classes of N (input) and 2N pairs; the count alone decides.
+    model = random_stable_model(3, 1, 2, rng=rng)
+    Gt, es, _ = transformed(model.A, model.B, model.C, 12, rng, instances=1)
+    res = exact_spectrum_attack(Gt, es, N=12, n=3)
+    assert res.diagnostics["separated_by"] == "bound_width" and res.diagnostics["width_splits"] == 1
+    assert spectrum_error(np.linalg.eigvals(model.A), res.estimates["eigenvalues"]) < SPEC_TOL
+
+
+@pytest.mark.parametrize(("u_max", "y_max"), [([1.0, 1.0], [1.0, 1.0]), ([1.0, 1.0], [1.0, 3.0]),
+                                              ([1.0, 2.0], [2.0, 1.0])])
+def test_refuses_single_instance_when_widths_coincide(tank, u_max, y_max):
+    # An input width equals an output width: no union of width classes has exactly the N·m
+    # input pairs, and a single instance has no bound variation either.
     rng = np.random.default_rng(12)
-    Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, instances=1)
+    Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, u_max=u_max, y_max=y_max, instances=1)
     with pytest.raises(AttackRefused) as exc:
         exact_spectrum_attack(Gt, es, N=10, n=4)
     assert exc.value.condition == "rows_separable"
+    # Two instances with different states fall back to the bound variation.
+    Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, u_max=u_max, y_max=y_max, instances=2)
+    res = exact_spectrum_attack(Gt, es, N=10, n=4)
+    assert res.diagnostics["separated_by"] == "instances:bound_variation"
+    assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
 
 
-def test_refuses_identical_instances(tank):
+def test_identical_instances(tank):
+    # Identical states add nothing to one instance: refused when the widths coincide, broken
+    # by the widths when they differ.
     rng = np.random.default_rng(13)
     x = rng.standard_normal(4)
-    Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, states=[x, x, x])
+    Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, states=[x, x, x], y_max=np.ones(2))
     with pytest.raises(AttackRefused) as exc:
         exact_spectrum_attack(Gt, es, N=10, n=4)
     assert exc.value.condition == "rows_separable"
+    Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, states=[x, x, x])
+    res = exact_spectrum_attack(Gt, es, N=10, n=4)
+    assert res.diagnostics["separated_by"] == "bound_width+structure"
+    assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
 
 
 def test_refuses_changing_key(tank):
@@ -266,7 +349,8 @@ def test_fast_decay_separation_by_bound_width():
     model = random_stable_model(2, 2, 2, rng=rng, radius=(0.3, 0.4))
     Gt, es, _ = transformed(model.A, model.B, model.C, 50, rng)
     res = exact_spectrum_attack(Gt, es, N=50, n=2)
-    assert res.diagnostics["separated_by"] == "bound_width"
+    # m = p: both width classes have N·m pairs; the varying output pairs rule out the swapped split.
+    assert res.diagnostics["separated_by"] == "bound_width+bound_variation"
     assert spectrum_error(np.linalg.eigvals(model.A), res.estimates["eigenvalues"]) < SPEC_TOL
     # ... equal widths cannot, and the attack says so.
     Gt, es, _ = transformed(model.A, model.B, model.C, 50, rng, y_max=np.ones(2))
@@ -331,8 +415,9 @@ def test_no_key_material_in_text(tank):
     text = repr(res) + str(res)
     for value in (R[0, 0], res.estimates["key_R"][0, 0]):
         assert f"{value:.4f}"[:7] not in text
+    Gt, es, (R, _, _) = transformed(tank.A, tank.B, tank.C, 10, rng, y_max=np.ones(2), instances=1)
     with pytest.raises(AttackRefused) as exc:
-        exact_spectrum_attack(Gt, es[:1], N=10, n=4)
+        exact_spectrum_attack(Gt, es, N=10, n=4)
     assert f"{R[0, 0]:.4f}"[:7] not in str(exc.value)
 
 
@@ -345,9 +430,10 @@ def test_signed_permutations_group():
 
 def test_rekey_study_with_the_proxy_mechanism(tank):
     # The proxy's own affine_permuted mechanism ("paper" keys): a fresh key per instance leaves
-    # one instance per epoch (refused); every second instance already breaks each epoch.
+    # one instance per epoch, and the tank's bound widths (u: 2, y: 4) break every one of them.
     rows = rekey_study(tank, 8, periods=(1, 2), steps=6, seed=3)
     by_period = {row["period"]: row for row in rows}
-    assert by_period[1]["broken"] == 0 and by_period[1]["refusals"] == {"rows_separable": 6}
+    assert by_period[1]["broken"] == 6 and by_period[1]["refusals"] == {}
+    assert by_period[1]["max_eig_rel_error"] < SPEC_TOL
     assert by_period[2]["epochs"] == 3 and by_period[2]["broken"] == 3
     assert by_period[2]["max_eig_rel_error"] < SPEC_TOL

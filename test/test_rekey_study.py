@@ -70,12 +70,15 @@ def test_structure_of_the_output(study: dict[str, Any]) -> None:
     json.dumps(study, allow_nan=False)  # JSON-serialisable as is (no NaN/Inf, no numpy scalars)
 
 
-def test_per_instance_keys_defeat_the_exact_spectrum_attack(study: dict[str, Any]) -> None:
+def test_per_instance_keys_do_not_defeat_the_exact_spectrum_attack(study: dict[str, Any]) -> None:
     att = _rows(study)["k=1"]["attack"]
     assert att["epochs_with_3_instances"] == 0
-    assert att["exact_spectrum_runs"] == 0 and att["exact_spectrum_broken"] == 0
-    # the attack function itself refuses a single instance per key (no bound variation)
-    assert att["probe_broken"] == 0 and set(att["probe_refused"]) == {"rows_separable"}
+    # One instance per key suffices: ẽ_a + ẽ_b of a ± row pair is the box width (tank: u 2, y 4),
+    # which separates input from output rows; every epoch is broken to rounding (~1e-12 here).
+    epochs = _rows(study)["k=1"]["epochs"]
+    assert att["exact_spectrum_runs"] == epochs and att["exact_spectrum_broken"] == epochs
+    assert att["exact_spectrum_worst_error_broken"] < 1e-8
+    assert att["probe_broken"] == epochs and att["probe_refused"] == {}
     assert att["theorem6_estimates"] == 0  # Theorem 6 needs I >= n + 3 instances of one key
 
 

@@ -45,7 +45,7 @@ from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_
 
 Array = NDArray[np.float64]
 
-EXACT_SPECTRUM_INSTANCES = 2  # instances of one key epoch the exact-spectrum attack needs (two states)
+EXACT_SPECTRUM_INSTANCES = 2  # tried from instance 1 of an epoch; retried here if refused (two states)
 #: Theorem 6 instances after which its (approximate) spectrum fixes the exact attack's global sign:
 #: its eigenvalue error is a few per cent, far below the distance 2|λ| between λ and −λ.
 SIGN_REFERENCE_INSTANCES = 20
@@ -217,13 +217,16 @@ class EavesdropperCore:
         if ep.theorem6 is not None and ep.solutions:
             out.extend(self._advance_theorem6(ep))
         uses_exact = mech in ("permuted", "dense_permuted", "affine") or mech.startswith("affine_permuted")
-        if uses_exact and not ep.exact_done and len(ep.order) >= EXACT_SPECTRUM_INSTANCES and p > 0:
-            ep.exact_done = True
-            es = [ep.instances[i]["e"] for i in ep.order[:EXACT_SPECTRUM_INSTANCES]]
+        # From the first instance of the epoch (the bound widths separate the rows), again at
+        # EXACT_SPECTRUM_INSTANCES if that was refused (the bound variation separates them).
+        if uses_exact and not ep.exact_done and len(ep.order) <= EXACT_SPECTRUM_INSTANCES and p > 0:
+            used = len(ep.order)
+            es = [ep.instances[i]["e"] for i in ep.order]
             res = self._run("exact_spectrum",
                             lambda: exact_spectrum_attack(ep.structure["G"], es, m=m, p=p, N=N, n=self.n))
+            ep.exact_done = res is not None or used >= EXACT_SPECTRUM_INSTANCES
             if res is not None:
-                out.append(self._publish("exact_spectrum", mech, res, EXACT_SPECTRUM_INSTANCES, k,
+                out.append(self._publish("exact_spectrum", mech, res, used, k,
                                          sign_ambiguous=not res.diagnostics.get("global_sign_resolved", False)))
         return out
 

@@ -5,9 +5,12 @@ The cloud receives ``G̃ = P G R`` and, per instance ``i``, ``ẽ_i = P(W + O x_
 over a few instances (Assumption "multiple_MPC", Assum: multiple_MPC). By Kerckhoffs it knows
 N, the mechanism and the box structure ``G = col(I, −I, 𝓖, −𝓖)``. The attack:
 
-1. Rows come in ``±`` pairs. Rows whose bound ``ẽ`` does not change between instances have a
-   zero ``O``-row: they are the input rows ``±R``; the others are ``±𝓖R``. (When fast decay
-   makes late output rows look constant too, the bound widths ``ẽ_a + ẽ_b`` separate them.)
+1. Rows come in ``±`` pairs, and a pair's bound sum ``ẽ_a + ẽ_b`` is its box width
+   (``u_max − u_min`` or ``y_max − y_min``), independent of the key, of r and of the state:
+   when the input widths differ from the output widths, ONE instance separates the input rows
+   ``±R`` from the output rows ``±𝓖R`` (each channel's width repeats N times; the count N·m
+   and, if needed, the structure of steps 2–4 pick the split). Otherwise rows whose bound
+   ``ẽ`` does not change between instances have a zero ``O``-row: they are the input rows.
 2. One row of each input pair gives ``R̂ = DΠR``; ``M = (𝓖R) R̂⁻¹ = D'Π' 𝓖 Πᵀ D`` is 𝓖 up
    to signed row and column permutations.
 3. The zero pattern of 𝓖 (block lower triangular: ``u_j`` reaches ``y_k`` only for
@@ -56,6 +59,7 @@ __all__ = [
     "signed_permutations",
     "time_order",
     "toeplitz_average",
+    "width_splits",
 ]
 
 _EPS = float(np.finfo(np.float64).eps)
@@ -196,6 +200,49 @@ def separate_rows(e_tilde: Array, pairs: NDArray[np.intp], N: int, m: int) -> tu
             f"{int(flat.sum())} constant-bound row pairs for {n_in} input pairs, and the bound widths do not "
             "tell inputs from late outputs (instances too few or too similar, fast decay, equal widths)")
     return is_input, diag
+
+def width_splits(e_tilde: Array, pairs: NDArray[np.intp], N: int, m: int) -> tuple[list[NDArray[np.bool_]], dict]:
+    """Step 1 from the bound widths alone: candidate input masks over the ``±`` pairs (one instance suffices).
+
+    For a pair (a, b) of rows ``±g`` of G̃, eq:gen_trans_param gives ``ẽ_a + ẽ_b = w_a + w_b``
+    (the ``O x`` and ``G r`` terms cancel): ``u_max − u_min`` of one input or ``y_max − y_min``
+    of one output (eq:constraint_all_block_matrices), independent of the key, of r and of the
+    state. Every channel's width occurs once per time step, i.e. exactly ``N`` times. Widths
+    (the mean over instances; ``e_tilde`` has shape ``(c, I)``, ``I ≥ 1``) are clustered with
+    twice the rounding of ``ẽ`` (:func:`_bound_rounding`); every cluster must then hold a
+    multiple of ``N`` pairs (whole channels), and a candidate is a union of clusters with
+    exactly ``Nm`` pairs. This is exact when no input shares its width with an output (the
+    clusters are then pure); the caller checks the candidates against the bound variation
+    and the structure of G̃. Returns ``(candidates, diagnostics)``; ``candidates`` is empty
+    when the widths cannot separate the rows (the reason is in ``diagnostics["width_reason"]``).
+    """
+    width = e_tilde[pairs[:, 0]].mean(axis=1) + e_tilde[pairs[:, 1]].mean(axis=1)
+    tol = 2.0 * _bound_rounding(e_tilde)
+    labels = _clusters(width, tol)
+    sizes = np.bincount(labels)
+    diag: dict[str, object] = {"width_classes": int(sizes.size),
+                               "width_threshold_rel": tol / max(float(np.abs(e_tilde).max()), np.finfo(float).tiny)}
+    if np.any(sizes % N):
+        diag["width_reason"] = f"bound-width classes of sizes {sorted(sizes.tolist())} are not multiples of N = {N}"
+        return [], diag
+    channels = sizes // N
+    candidates = [labels_in for labels_in in (
+        np.array(sel, dtype=bool) for sel in itertools.product((False, True), repeat=sizes.size))
+        if int(channels[labels_in].sum()) == m]
+    if not candidates:
+        diag["width_reason"] = (f"no union of bound-width classes (channels per class {channels.tolist()}) "
+                                f"has the m = {m} input channels (an input width equals an output width)")
+    return [sel[labels] for sel in candidates], diag
+
+
+def _flat_pairs(e_tilde: Array, pairs: NDArray[np.intp]) -> NDArray[np.bool_]:
+    """Pairs whose bounds do not vary across instances beyond rounding (shape ``(pairs,)``).
+
+    Input rows have ``ẽ = P(W − G r)`` (zero O-rows): a varying pair is an output pair.
+    """
+    variation = np.abs(e_tilde[:, 1:] - e_tilde[:, :1]).max(axis=1)
+    return variation[pairs].max(axis=1) <= _bound_rounding(e_tilde)
+
 
 
 def time_order(support: NDArray[np.bool_], N: int, m: int,
@@ -449,6 +496,183 @@ def _realise(markov: Array, n: int | None, split: float) -> tuple[HoKalmanResult
     return hk, "hankel_rank == n"
 
 
+@dataclass(frozen=True)
+class _Identification:
+    """Steps 2–4 for one input/output split: everything but the sign resolution and relabelling."""
+
+    in_pairs: NDArray[np.intp]
+    out_pairs: NDArray[np.intp]
+    R_hat: Array
+    row_time: NDArray[np.intp]
+    col_time: NDArray[np.intp]
+    hyp: _Hypothesis
+    markov: Array
+    hk: HoKalmanResult
+    eig: NDArray[np.complex128]
+    split: float
+    pre: dict[str, bool]
+    diag: dict[str, object]
+
+    @property
+    def hankel_tail(self) -> float:
+        """``s_{n+1}/s_1`` of the Hankel matrix at the chosen order (0 if it has only n values)."""
+        s = self.hk.singular_values
+        return float(s[self.hk.n] / s[0]) if s.size > self.hk.n and s[0] > 0 else 0.0
+
+    @property
+    def residual(self) -> float:
+        """How far the Markov data are from an exact realisation at the chosen order (relative)."""
+        return max(self.hankel_tail, self.hk.shift_residual)
+
+
+def _identify(G0: Array, pairs: NDArray[np.intp], is_input: NDArray[np.bool_], N: int, m: int, p: int,
+              n: int | None) -> _Identification:
+    """Steps 2–4 of the module docstring on G̃ alone, given which ``±`` pairs are inputs.
+
+    Raises ``AttackRefused`` naming the failed condition ("key_invertible", "time_order",
+    "block_lower_triangular", "block_toeplitz_alignment", "alignment_unique", "N >= 2n+1").
+    """
+    in_pairs, out_pairs = pairs[is_input], pairs[~is_input]
+    pre: dict[str, bool] = {}
+    # Step 2: R̂ = DΠR from one row of each input pair; M = 𝓖 up to signed permutations.
+    R_hat = G0[in_pairs[:, 0]]
+    Y_tilde = G0[out_pairs[:, 0]]
+    cond = float(np.linalg.cond(R_hat))
+    if not np.isfinite(cond) or cond * _EPS * _SAFETY >= 1.0:
+        raise AttackRefused("key_invertible", "the input rows of G̃ are numerically singular")
+    pre["key_invertible"] = True
+    M = np.linalg.solve(R_hat.T, Y_tilde.T).T  # Ỹ R̂⁻¹
+    normM = float(np.linalg.norm(M, 2))
+    tiny = np.finfo(float).tiny
+    # Forward error of the solve: ‖δM‖ ≲ κ(R̂)·eps·‖M‖ (per entry at most that), times safety.
+    tol_M = _SAFETY * cond * _EPS * max(normM, tiny)
+    diag: dict[str, object] = {"key_condition": cond, "entry_tolerance_rel": tol_M / max(normM, tiny)}
+
+    # Step 3: time order from the zero pattern, then the block-Toeplitz alignment.
+    support = np.abs(M) > tol_M
+    row_time, col_time = time_order(support, N, m, p)
+    pre["time_order"] = True
+    Mb = _blocks(M, row_time, col_time, N)
+    upper = np.triu(np.ones((N, N), dtype=bool), k=1)  # blocks (k−1, j), j ≥ k: structural zeros
+    zero_resid = float(np.abs(Mb[upper]).max()) if upper.any() else 0.0
+    if zero_resid > tol_M:
+        raise AttackRefused("block_lower_triangular", "entries above the block diagonal are not zero")
+    beam = align_block_toeplitz(Mb, tol_M)
+    pre["block_toeplitz_alignment"] = True
+    diag["alignment_hypotheses"] = len(beam)
+    diag["alignment_residual_rel"] = min(h.residual for h in beam) / max(normM, tiny)
+    diag["structural_zero_residual_rel"] = zero_resid / max(normM, tiny)
+
+    # Step 4: Ho–Kalman per surviving hypothesis; all must give the same spectrum up to sign.
+    # Exact-data quantities (shift residual, spectral differences) sit at the rounding level
+    # tol_rel ≈ κ·eps; structural ones are O(1). Their geometric middle √tol_rel separates them.
+    tol_rel = tol_M / max(normM, tiny)
+    split = float(np.sqrt(tol_rel))
+    realisations = []
+    for hyp in beam[:8]:
+        markov = toeplitz_average(Mb, hyp.S, hyp.T)
+        hk, condition = _realise(markov, n, split)
+        realisations.append((hyp, markov, hk))
+    hyp, markov, hk = realisations[0]
+    pre[condition] = True
+    eig = np.linalg.eigvals(hk.A)
+    for _, _, other in realisations[1:]:
+        e2 = np.linalg.eigvals(other.A)
+        if e2.size != eig.size or min(_eigs_match(eig, e2), _eigs_match(eig, -e2)) > split:
+            raise AttackRefused("alignment_unique", "consistent relabellings give different spectra "
+                                "(decoupled channels: a sign per channel is not identifiable)")
+    pre["alignment_unique"] = True
+    return _Identification(in_pairs=in_pairs, out_pairs=out_pairs, R_hat=R_hat, row_time=row_time,
+                           col_time=col_time, hyp=hyp, markov=markov, hk=hk, eig=eig, split=split,
+                           pre=pre, diag=diag)
+
+
+def _select_split(G0: Array, E: Array, pairs: NDArray[np.intp], N: int, m: int, p: int,
+                  n: int | None) -> tuple[_Identification, dict]:
+    """Step 1 (input vs output pairs) and steps 2–4, trying the bound widths first.
+
+    1. :func:`width_splits` gives the count-consistent splits by bound width (one instance
+       suffices). With two or more instances, splits that put a varying pair among the inputs
+       are dropped (:func:`_flat_pairs`).
+    2. Each remaining split is identified (:func:`_identify`); a split must realise its Markov
+       data exactly (Hankel tail ``s_{n+1}/s_1`` and shift residual at rounding). When several
+       do (m = p and two width classes: the swapped split reads ``R (𝓖R)⁻¹ = 𝓖⁻¹``, also
+       block lower-triangular Toeplitz), the one of least order wins: the swapped data are the
+       Markov parameters of ``z⁻¹(z·G(z))⁻¹``, of McMillan degree ``n + rank h(1) > n``.
+       Splits whose residual exceeds ``_SAFETY`` times the best one are dropped first (their
+       inexactness is structural; an ill-conditioned wrong R̂ can loosen its own threshold).
+    3. If the widths do not separate the rows, the multi-instance rule :func:`separate_rows`
+       (bound variation, refined by widths) decides, or refuses ("rows_separable").
+    ``diagnostics["separated_by"]`` records the criterion: "bound_width" (widths alone give one
+    split), "bound_width+bound_variation", "bound_width+structure" or "bound_variation"/"bound_width"
+    (the multi-instance rule's own labels, prefixed "instances:").
+    """
+    candidates, diag = width_splits(E, pairs, N, m)
+    diag["width_splits"] = len(candidates)
+    criterion = "bound_width"
+    if E.shape[1] >= 2 and candidates:
+        flat = _flat_pairs(E, pairs)
+        kept = [c for c in candidates if flat[c].all()]
+        if len(kept) < len(candidates):
+            criterion = "bound_width+bound_variation"
+        candidates = kept
+    if len(candidates) > 1:
+        criterion = "bound_width+structure"
+    tried: list[tuple[NDArray[np.bool_], AttackRefused]] = []
+    found: list[_Identification] = []
+    # Exactness is judged at the resolution of the best-conditioned candidate key R̂: the true
+    # split's residual is its rounding (≈ κ(R)·eps), far below √(_SAFETY·κ_min·eps); a wrong split
+    # with an ill-conditioned R̂ must not loosen the test with its own rounding estimate.
+    conds = [float(np.linalg.cond(G0[pairs[c][:, 0]])) for c in candidates]
+    finite = [c for c in conds if np.isfinite(c)]
+    split_ref = float(np.sqrt(_SAFETY * _EPS * min(finite))) if finite else 0.0
+    for cand in candidates:
+        try:
+            ident = _identify(G0, pairs, cand, N, m, p, n)
+        except AttackRefused as exc:
+            tried.append((cand, exc))
+            continue
+        if len(candidates) == 1 or ident.residual <= split_ref:
+            found.append(ident)
+        else:
+            tried.append((cand, AttackRefused("rows_separable", "a bound-width split does not realise "
+                                                                "its Markov data exactly")))
+    if found:
+        # All splits read the same G̃: the true one's residual is rounding. One more than _SAFETY
+        # times the best residual is structural.
+        floor = _SAFETY * max(min(f.residual for f in found), _EPS)
+        found = [f for f in found if f.residual <= floor]
+        order = min(f.hk.n for f in found)
+        best = [f for f in found if f.hk.n == order]
+        if len(best) > 1:
+            raise AttackRefused("rows_separable", f"{len(best)} input/output splits by bound width fit the "
+                                "structure of G̃ equally well")
+        diag["separated_by"] = criterion
+        diag["fitting_split_orders"] = sorted(f.hk.n for f in found)
+        return best[0], diag
+    # The widths do not decide: the multi-instance rule (bound variation), unless it repeats a split
+    # already tried, whose refusal is then the reason.
+    try:
+        is_input, sep = separate_rows(E, pairs, N, m)
+    except AttackRefused as exc:
+        conditions = sorted({t.condition for _, t in tried})
+        if len(conditions) == 1:
+            raise tried[0][1] from exc  # every width split fails the same way: that is the reason
+        if conditions:
+            raise AttackRefused("rows_separable", f"no bound-width split fits the structure of G̃ (they fail: "
+                                f"{', '.join(conditions)}) and {len(E[0])} instance(s) do not separate rows "
+                                "by variation") from exc
+        why = str(exc).split("failed: ", 1)[-1]
+        raise AttackRefused("rows_separable",
+                            f"{diag.get('width_reason', 'the bound widths do not separate the rows')}; {why}") from exc
+    for cand, exc in tried:
+        if np.array_equal(cand, is_input):
+            raise exc
+    diag.update(sep)
+    diag["separated_by"] = f"instances:{sep['separated_by']}"
+    return _identify(G0, pairs, is_input, N, m, p, n), diag
+
+
 def exact_spectrum_attack(
     G_tilde: object,
     e_tilde_list: Sequence[object],
@@ -463,7 +687,9 @@ def exact_spectrum_attack(
     """Recover spec(A) (up to a global sign) from ``(G̃, ẽ_1 … ẽ_I)`` of eq:gen_trans_param.
 
     ``G_tilde``: ``(2N(m+p), Nm)`` or a list of per-instance copies (a fixed key is required);
-    ``e_tilde_list``: one ``(2N(m+p),)`` bound vector per instance (Assum: multiple_MPC).
+    ``e_tilde_list``: one ``(2N(m+p),)`` bound vector per instance. ONE instance suffices when
+    the input and output bound widths differ (they separate the rows, :func:`_select_split`);
+    otherwise two or more with different states (Assum: multiple_MPC) are needed.
     ``m``, ``p`` follow from the box structure if omitted; ``n`` (the state order) is passed
     to Ho–Kalman (Lemma 1, lem:G_known: ``N ≥ 2n+1``), otherwise chosen from the Hankel gap.
     ``sign_reference``: optional spectrum (e.g. from the Theorem 6 attack,
@@ -487,67 +713,18 @@ def exact_spectrum_attack(
     G0 = _fixed_structure(G_tilde)
     m_, p_ = _dimensions(G0.shape, N, m, p)
     E = _as_instances(e_tilde_list, G0.shape[0])
-    pre: dict[str, bool] = {}
-    diag: dict[str, object] = {"instances": E.shape[1], "N": N, "m": m_, "p": p_}
+    diag: dict[str, object] = {"instances": E.shape[1], "N": N, "m": m_, "p": p_,
+                               "scale_G": float(np.abs(G0).max())}
 
-    # Step 1: ± pairs, then input pairs (constant bounds) vs output pairs.
-    scale_G = float(np.abs(G0).max())
+    # Step 1: ± pairs, then input pairs vs output pairs (bound widths, else bound variation).
     # Negating a row of G before multiplying by R is exact in floating point, so true pairs
     # match to the rounding of a length-Nm dot product; _SAFETY·Nm·eps bounds it generously.
     pairs = pair_rows(G0, E, rtol=_SAFETY * G0.shape[1] * _EPS, e_tol=_bound_rounding(E))
-    pre["rows_paired"] = True
-    is_input, sep = separate_rows(E, pairs, N, m_)
-    pre["rows_separable"] = True
+    ident, sep = _select_split(G0, E, pairs, N, m_, p_, n)
+    pre: dict[str, bool] = {"rows_paired": True, "rows_separable": True, **ident.pre}
     diag.update(sep)
-    in_pairs, out_pairs = pairs[is_input], pairs[~is_input]
-
-    # Step 2: R̂ = DΠR from one row of each input pair; M = 𝓖 up to signed permutations.
-    R_hat = G0[in_pairs[:, 0]]
-    Y_tilde = G0[out_pairs[:, 0]]
-    cond = float(np.linalg.cond(R_hat))
-    if not np.isfinite(cond) or cond * _EPS * _SAFETY >= 1.0:
-        raise AttackRefused("key_invertible", "the input rows of G̃ are numerically singular")
-    pre["key_invertible"] = True
-    M = np.linalg.solve(R_hat.T, Y_tilde.T).T  # Ỹ R̂⁻¹
-    normM = float(np.linalg.norm(M, 2))
-    # Forward error of the solve: ‖δM‖ ≲ κ(R̂)·eps·‖M‖ (per entry at most that), times safety.
-    tol_M = _SAFETY * cond * _EPS * max(normM, np.finfo(float).tiny)
-    diag.update({"key_condition": cond, "entry_tolerance_rel": tol_M / max(normM, np.finfo(float).tiny),
-                 "scale_G": scale_G})
-
-    # Step 3: time order from the zero pattern, then the block-Toeplitz alignment.
-    support = np.abs(M) > tol_M
-    row_time, col_time = time_order(support, N, m_, p_)
-    pre["time_order"] = True
-    Mb = _blocks(M, row_time, col_time, N)
-    upper = np.triu(np.ones((N, N), dtype=bool), k=1)  # blocks (k−1, j), j ≥ k: structural zeros
-    zero_resid = float(np.abs(Mb[upper]).max()) if upper.any() else 0.0
-    if zero_resid > tol_M:
-        raise AttackRefused("block_lower_triangular", "entries above the block diagonal are not zero")
-    beam = align_block_toeplitz(Mb, tol_M)
-    pre["block_toeplitz_alignment"] = True
-    diag["alignment_hypotheses"] = len(beam)
-    diag["alignment_residual_rel"] = min(h.residual for h in beam) / max(normM, np.finfo(float).tiny)
-
-    # Step 4: Ho–Kalman per surviving hypothesis; all must give the same spectrum up to sign.
-    # Exact-data quantities (shift residual, spectral differences) sit at the rounding level
-    # tol_rel ≈ κ·eps; structural ones are O(1). Their geometric middle √tol_rel separates them.
-    tol_rel = tol_M / max(normM, np.finfo(float).tiny)
-    split = float(np.sqrt(tol_rel))
-    realisations = []
-    for hyp in beam[:8]:
-        markov = toeplitz_average(Mb, hyp.S, hyp.T)
-        hk, condition = _realise(markov, n, split)
-        realisations.append((hyp, markov, hk))
-    hyp, markov, hk = realisations[0]
-    pre[condition] = True
-    eig = np.linalg.eigvals(hk.A)
-    for _, _, other in realisations[1:]:
-        e2 = np.linalg.eigvals(other.A)
-        if e2.size != eig.size or min(_eigs_match(eig, e2), _eigs_match(eig, -e2)) > split:
-            raise AttackRefused("alignment_unique", "consistent relabellings give different spectra "
-                                "(decoupled channels: a sign per channel is not identifiable)")
-    pre["alignment_unique"] = True
+    diag.update(ident.diag)
+    hyp, markov, hk, eig, split = ident.hyp, ident.markov, ident.hk, ident.eig, ident.split
 
     sign_resolved = False
     if sign_reference is not None:
@@ -558,10 +735,10 @@ def exact_spectrum_attack(
             hk, _ = _realise(markov, hk.n, split)
         sign_resolved = ref.size == eig.size
     diag.update({"order": hk.n, "hankel_gap": hk.gap, "hankel_shift_residual": hk.shift_residual,
-                 "global_sign_resolved": sign_resolved, "structural_zero_residual_rel":
-                 zero_resid / max(normM, np.finfo(float).tiny)})
+                 "hankel_tail_rel": ident.hankel_tail, "global_sign_resolved": sign_resolved})
 
-    key_R, u_range, y_range = _relabel(hyp, R_hat, E, in_pairs, out_pairs, row_time, col_time, N)
+    key_R, u_range, y_range = _relabel(hyp, ident.R_hat, E, ident.in_pairs, ident.out_pairs,
+                                       ident.row_time, ident.col_time, N)
     estimates: dict[str, Any] = {
         "eigenvalues": eig, "eigenvalues_flipped": -eig, "markov": markov, "A": hk.A, "B": hk.B, "C": hk.C,
         "key_R": key_R, "G": np.linalg.solve(key_R.T, G0.T).T, "u_range": u_range, "y_range": y_range}
