@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from mpc_privacy_attack.attacks import AttackRefused, Theorem5Stream
 from mpc_privacy_attack.live import EXACT_SPECTRUM_INSTANCES, EavesdropperCore
@@ -270,7 +271,7 @@ class _Osqp:
     def __init__(self, H: Array, G: Array) -> None:
         import osqp
 
-        self._solved = int(osqp.constant("OSQP_SOLVED"))
+        self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
         self._prob = osqp.OSQP()
         c = G.shape[0]
         with _quiet_stdout():
@@ -564,6 +565,7 @@ def measure_session(model: PlantModel, N: int, steps: int, cfg: BenchConfig, wor
                     domain_index: int) -> dict[str, Any]:
     """ROS lockstep session vs the in-process loop at horizon ``N`` (in-process → ROS → in-process)."""
     from mpc_privacy_attack.session import SessionConfig, run_session
+    from mpc_privacy_cloud import topics
 
     seed = cfg.seed + N
     loops = []
@@ -587,6 +589,7 @@ def measure_session(model: PlantModel, N: int, steps: int, cfg: BenchConfig, wor
     K = int(summary["steps"])
     total_msgs = sum(v["messages"] for v in traffic.values())
     total_bytes = sum(v["bytes"] for v in traffic.values())
+    once = traffic.get(topics.QP_STRUCTURE, {"messages": 0, "bytes": 0})
     ros = summary["step_latency_ms"]
     inproc = _dist(inproc_steps)
     stages = {name: _dist([v for loop in loops for v in loop.stages[name]]) for name in ("instance", "solve", "answer")}
@@ -598,6 +601,8 @@ def measure_session(model: PlantModel, N: int, steps: int, cfg: BenchConfig, wor
         "ros_solve_ms": summary["solve_time_ms"], "fallbacks_ros": summary["fallbacks"],
         "fallbacks_inprocess": sum(loop.fallbacks for loop in loops),
         "messages_per_step": total_msgs / max(1, K), "bytes_per_step": total_bytes / max(1, K),
+        "stream_messages_per_step": (total_msgs - once["messages"]) / max(1, K),
+        "stream_bytes_per_step": (total_bytes - once["bytes"]) / max(1, K), "structure_bytes": once["bytes"],
         "per_topic": {t: {"messages_per_step": v["messages"] / max(1, K), "bytes_per_step": v["bytes"] / max(1, K),
                           "messages": v["messages"], "bytes": v["bytes"]} for t, v in sorted(traffic.items())},
         "bag_file_bytes_per_step": sum(f.stat().st_size for f in (out / "bag").glob("*.mcap")) / max(1, K),
@@ -661,6 +666,8 @@ def measure_memory(cfg: BenchConfig, workdir: Path, domain_index: int) -> dict[s
         "ratio_inprocess_imports": results["inprocess"]["peak_rss_mib"] / base,
         "ratio_session_inprocess": results["session"]["peak_rss_mib"] / results["inprocess"]["peak_rss_mib"],
         "session_minus_imports_mib": results["session"]["peak_rss_mib"] - base,
+        # ru_maxrss of a child started by vfork + exec carries the parent's RSS over exec on Linux,
+        # so it bounds the parent, not the child; VmHWM above is the child's own peak
         "children_ru_maxrss_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
     }
 
@@ -677,7 +684,8 @@ def _flat_medians(section: dict[str, Any]) -> dict[str, float | None]:
     for name, fig in section["proxy"].items():
         out[f"proxy.{name}"] = fig["ms"]["median"]
     for name, fig in section["eavesdropper"].items():
-        out[f"eavesdropper.{name}"] = fig["update_ms"]["median"]
+        # refusals (no estimate at this size) cost nothing like an estimate: left out of the fit
+        out[f"eavesdropper.{name}"] = fig["update_ms"]["median"] if fig["estimating"] else None
     return out
 
 
@@ -727,6 +735,59 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def _section_cloud(cfg: BenchConfig, model: PlantModel, backends: list[str], say: Callable[[str], None],
+                   workdir: Path) -> dict[str, Any]:
+    cloud, proxy, eaves, medians = {}, {}, {}, {}
+    for N in cfg.horizons:
+        say(f"bench: cloud N={N} ({cfg.samples_at(N)} instances, back-ends {', '.join(backends)})")
+        raw = measure_problem(model, N, cfg.samples_at(N), cfg.rekeys_at(N), backends=backends,
+                              mechanism=cfg.mechanism, distribution=cfg.key_distribution, seed=cfg.seed + N,
+                              peer_samples=cfg.peer_samples_at(N))
+        fig = summarise_problem(raw, backends)
+        cloud[N], proxy[N], eaves[N] = fig["cloud"], fig["proxy"], fig["eavesdropper"]
+        medians[N] = _flat_medians(fig)
+    return {"cloud": cloud, "proxy": proxy, "eavesdropper": eaves, "backend_choice": backend_choice(cloud),
+            "scaling": {"vs_N": _exponents(medians)}}
+
+
+def _section_random_n(cfg: BenchConfig, model: PlantModel, backends: list[str], say: Callable[[str], None],
+                      workdir: Path) -> dict[str, Any]:
+    rng = np.random.default_rng(cfg.seed)
+    per_n, medians = {}, {}
+    for n in cfg.random_n:
+        say(f"bench: random plant n={n} at N={cfg.random_N}")
+        plant = random_stable_model(n, cfg.random_m, cfg.random_p, rng=rng)
+        raw = measure_problem(plant, cfg.random_N, cfg.random_samples, 2, backends=backends,
+                              mechanism=cfg.mechanism, distribution=cfg.key_distribution, seed=cfg.seed + n)
+        per_n[n] = summarise_problem(raw, backends)
+        medians[n] = _flat_medians(per_n[n])
+    return {"random_n": {"N": cfg.random_N, "m": cfg.random_m, "p": cfg.random_p, "n": per_n},
+            "scaling": {"vs_n": _exponents(medians)}}
+
+
+def _section_session(cfg: BenchConfig, model: PlantModel, backends: list[str], say: Callable[[str], None],
+                     workdir: Path) -> dict[str, Any]:
+    sessions = {}
+    for i, N in enumerate(cfg.session_horizons):
+        say(f"bench: session N={N} ({cfg.session_steps} steps, ROS vs in-process)")
+        sessions[N] = measure_session(model, N, cfg.session_steps, cfg, workdir, i)
+    ns = sorted(sessions)
+    exps = {key: growth_exponent(ns, [sessions[N][key]["median"] for N in ns])
+            for key in ("ros_latency_ms", "inprocess_latency_ms")}
+    return {"session": sessions, "scaling": {"session_vs_N": exps}}
+
+
+def _section_memory(cfg: BenchConfig, model: PlantModel, backends: list[str], say: Callable[[str], None],
+                    workdir: Path) -> dict[str, Any]:
+    say(f"bench: memory of a {cfg.memory_steps}-step session at N={cfg.memory_horizon} (child processes)")
+    return {"memory": measure_memory(cfg, workdir, len(cfg.session_horizons))}
+
+
+_SECTIONS: dict[str, Callable[..., dict[str, Any]]] = {
+    "cloud": _section_cloud, "random_n": _section_random_n, "session": _section_session, "memory": _section_memory,
+}
+
+
 def run_bench(out: Path, *, quick: bool = False, config: BenchConfig | None = None,
               log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the bench (``config`` or the full / quick preset), write JSON to ``out``, return the results.
@@ -734,10 +795,14 @@ def run_bench(out: Path, *, quick: bool = False, config: BenchConfig | None = No
     Keys: ``meta``, ``cloud`` (per horizon: ``solve_ms``, ``error``, ``solved_fraction``,
     ``ratio_transformed_plain``, ``ratio_clarabel_daqp`` …), ``backend_choice``, ``proxy`` and
     ``eavesdropper`` (per horizon), ``random_n`` (per n: ``cloud``/``proxy``/``eavesdropper``),
-    ``session`` (per horizon), ``memory``, ``scaling`` (``vs_N``, ``vs_n``: figure → exponent).
-    Sections not in ``config.sections`` are absent.
+    ``session`` (per horizon), ``memory``, ``scaling`` (``vs_N``, ``vs_n``, ``session_vs_N``:
+    figure → exponent), ``errors`` (section → message of a section that failed; the others
+    still run). Sections not in ``config.sections`` are absent.
     """
     cfg = config or (BenchConfig.quick() if quick else BenchConfig.full())
+    unknown = set(cfg.sections) - set(_SECTIONS)
+    if unknown:
+        raise BenchError(f"unknown bench sections {sorted(unknown)}; known: {list(_SECTIONS)}")
     say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out = Path(out)
     backends = _available_backends()
@@ -749,55 +814,26 @@ def run_bench(out: Path, *, quick: bool = False, config: BenchConfig | None = No
         "clarabel": clarabel.__version__, "numpy": np.__version__, "python": platform.python_version(),
         "machine": platform.machine(), "cpus": os.cpu_count(),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "section_wall_s": {},
-    }}
+    }, "scaling": {}, "errors": {}}
     model = load_model()
-    with tempfile.TemporaryDirectory(prefix="mpc-privacy-bench-") as tmp:
-        workdir = Path(tmp)
-        if "cloud" in cfg.sections:
+    # BLAS at one thread for every measurement: the machine has 2 cores (shared with other
+    # work) and the problems are small (G is 400 × 100 at N = 50, 1600 × 400 at N = 200), so BLAS
+    # threads gain nothing and only add contention and timing noise (several-fold at N = 50 in
+    # the rekey study).
+    with tempfile.TemporaryDirectory(prefix="mpc-privacy-bench-") as tmp, \
+            threadpool_limits(limits=1, user_api="blas") as blas:
+        results["meta"]["blas_threads_before"] = blas.get_original_num_threads().get("blas")
+        for name in cfg.sections:
             t0 = time.perf_counter()
-            cloud, proxy, eaves, medians = {}, {}, {}, {}
-            for N in cfg.horizons:
-                say(f"bench: cloud N={N} ({cfg.samples_at(N)} instances, back-ends {', '.join(backends)})")
-                raw = measure_problem(model, N, cfg.samples_at(N), cfg.rekeys_at(N), backends=backends,
-                                      mechanism=cfg.mechanism, distribution=cfg.key_distribution, seed=cfg.seed + N,
-                                      peer_samples=cfg.peer_samples_at(N))
-                fig = summarise_problem(raw, backends)
-                cloud[N], proxy[N], eaves[N] = fig["cloud"], fig["proxy"], fig["eavesdropper"]
-                medians[N] = _flat_medians(fig)
-            results.update(cloud=cloud, proxy=proxy, eavesdropper=eaves, backend_choice=backend_choice(cloud))
-            results.setdefault("scaling", {})["vs_N"] = _exponents(medians)
-            results["meta"]["section_wall_s"]["cloud"] = time.perf_counter() - t0
-        if "random_n" in cfg.sections:
-            t0 = time.perf_counter()
-            rng = np.random.default_rng(cfg.seed)
-            per_n, medians_n = {}, {}
-            for n in cfg.random_n:
-                say(f"bench: random plant n={n} at N={cfg.random_N}")
-                plant = random_stable_model(n, cfg.random_m, cfg.random_p, rng=rng)
-                raw = measure_problem(plant, cfg.random_N, cfg.random_samples, 2, backends=backends,
-                                      mechanism=cfg.mechanism, distribution=cfg.key_distribution, seed=cfg.seed + n)
-                per_n[n] = summarise_problem(raw, backends)
-                medians_n[n] = _flat_medians(per_n[n])
-            results["random_n"] = {"N": cfg.random_N, "m": cfg.random_m, "p": cfg.random_p, "n": per_n}
-            results.setdefault("scaling", {})["vs_n"] = _exponents(medians_n)
-            results["meta"]["section_wall_s"]["random_n"] = time.perf_counter() - t0
-        if "session" in cfg.sections:
-            t0 = time.perf_counter()
-            sessions = {}
-            for i, N in enumerate(cfg.session_horizons):
-                say(f"bench: session N={N} ({cfg.session_steps} steps, ROS vs in-process)")
-                sessions[N] = measure_session(model, N, cfg.session_steps, cfg, workdir, i)
-            results["session"] = sessions
-            ns = sorted(sessions)
-            results.setdefault("scaling", {})["session_vs_N"] = {
-                key: growth_exponent(ns, [sessions[N][key]["median"] for N in ns])
-                for key in ("ros_latency_ms", "inprocess_latency_ms")}
-            results["meta"]["section_wall_s"]["session"] = time.perf_counter() - t0
-        if "memory" in cfg.sections:
-            t0 = time.perf_counter()
-            say(f"bench: memory of a {cfg.memory_steps}-step session at N={cfg.memory_horizon} (child processes)")
-            results["memory"] = measure_memory(cfg, workdir, len(cfg.session_horizons))
-            results["meta"]["section_wall_s"]["memory"] = time.perf_counter() - t0
+            try:
+                part = _SECTIONS[name](cfg, model, backends, say, Path(tmp))
+            except Exception as exc:  # one failed section must not lose a ten-minute run
+                results["errors"][name] = f"{type(exc).__name__}: {exc}"
+                say(f"bench: section {name} failed: {type(exc).__name__}: {exc}")
+                continue
+            results["scaling"].update(part.pop("scaling", {}))
+            results.update(part)
+            results["meta"]["section_wall_s"][name] = time.perf_counter() - t0
     results["meta"]["wall_s"] = time.perf_counter() - started
     results = _jsonable(results)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -868,7 +904,8 @@ def format_table(results: dict[str, Any]) -> str:
                     cells.append(f"{'—':>24}")
                     continue
                 ms = fig.get("update_ms", fig.get("ms"))
-                cells.append(f"{_md(ms) + ' ×' + _f(fig['fraction_of_solve']['median'], '.2g'):>24}")
+                mark = "" if fig.get("estimating", True) else " ref"  # every update refused
+                cells.append(f"{_md(ms) + ' ×' + _f(fig['fraction_of_solve']['median'], '.2g') + mark:>24}")
             lines.append(f"{N:>4} " + " ".join(cells))
     rn = results.get("random_n")
     if rn:
@@ -891,14 +928,17 @@ def format_table(results: dict[str, Any]) -> str:
                 f"{_f(fig['eavesdropper']['theorem6']['update_ms']['median']):>8}")
     ses = results.get("session")
     if ses:
-        lines += ["", "Session, lockstep: state published → input applied (ms median/p95)",
+        lines += ["", "Session, lockstep: state published → input applied (ms median/p95); msgs and bytes per step "
+                  "without the one-off structure (+once, bytes); in-process stages and ROS extra: ms median",
                   f"{'N':>4} {'ROS':>13} {'in-process':>13} {'ROS/in-proc':>11} {'msgs/step':>9} {'bytes/step':>10} "
-                  f"{'instance':>8} {'solve':>8} {'answer':>8} {'ROS extra':>9}"]
+                  f"{'+once':>8} {'instance':>8} {'solve':>8} {'answer':>8} {'ROS extra':>9}"]
         for N, s in ses.items():
             st = s["inprocess_stages_ms"]
             lines.append(f"{N:>4} {_md(s['ros_latency_ms']):>13} {_md(s['inprocess_latency_ms']):>13} "
-                         f"{_f(s['ratio_ros_inprocess']['median'], '.2f'):>11} {_f(s['messages_per_step'], '.3g'):>9} "
-                         f"{_f(s['bytes_per_step'], '.4g'):>10} {_f(st['instance']['median']):>8} "
+                         f"{_f(s['ratio_ros_inprocess']['median'], '.2f'):>11} "
+                         f"{_f(s['stream_messages_per_step'], '.3g'):>9} "
+                         f"{_f(s['stream_bytes_per_step'], '.4g'):>10} {_f(s['structure_bytes'], '.3g'):>8} "
+                         f"{_f(st['instance']['median']):>8} "
                          f"{_f(st['solve']['median']):>8} {_f(st['answer']['median']):>8} "
                          f"{_f(s['ros_overhead_ms']):>9}")
     mem = results.get("memory")
@@ -917,6 +957,8 @@ def format_table(results: dict[str, Any]) -> str:
             if sc.get(key):
                 items = ", ".join(f"{name} {_f(v, '.2f')}" for name, v in sc[key].items())
                 lines += ["", f"Growth exponents {label}: {items}"]
+    for name, msg in results.get("errors", {}).items():
+        lines += ["", f"SECTION FAILED: {name}: {msg}"]
     return "\n".join(lines)
 
 
@@ -931,15 +973,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = BenchConfig.quick() if args.quick else BenchConfig.full()
     if args.sections:
         wanted = tuple(s.strip() for s in args.sections.split(",") if s.strip())
-        unknown = set(wanted) - set(cfg.sections)
+        unknown = set(wanted) - set(_SECTIONS)
         if unknown:
-            ap.error(f"unknown sections {sorted(unknown)}; known: {list(cfg.sections)}")
+            ap.error(f"unknown sections {sorted(unknown)}; known: {list(_SECTIONS)}")
         from dataclasses import replace
 
         cfg = replace(cfg, sections=wanted)
     results = run_bench(args.out, quick=args.quick, config=cfg)
     print(format_table(results))
-    return 0
+    return 1 if results.get("errors") else 0
 
 
 if __name__ == "__main__":

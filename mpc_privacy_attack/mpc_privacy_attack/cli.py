@@ -1,7 +1,7 @@
 """``mpc-privacy``: the user's command line (design.md "Command line").
 
   mpc-privacy session  [--model FILE] [--scenario authors|paper] [--mechanism NAME] [--rekey-every K]
-                       [--horizon N] [--steps K] [--seed S] --out DIR
+                       [--horizon N] [--steps K] [--seed S] [--solver clarabel|daqp] --out DIR
   mpc-privacy analyze  BAG --out DIR [--truth FILE|default]
   mpc-privacy figures  --out DIR [--quick]
   mpc-privacy bench    --out FILE [--quick]
@@ -31,7 +31,8 @@ def _session(args: argparse.Namespace) -> int:
 
     config = SessionConfig(model_file=args.model, scenario=args.scenario, mechanism=args.mechanism,
                            horizon=args.horizon, steps=args.steps, seed=args.seed, rekey_every=args.rekey_every,
-                           key_distribution=args.keys, domain_id=args.domain_id, cloud=not args.external_cloud)
+                           key_distribution=args.keys, domain_id=args.domain_id, cloud=not args.external_cloud,
+                           cloud_solver=args.solver)
     out = Path(args.out)
     if (out / "bag").exists():
         print(f"mpc-privacy: {out / 'bag'} exists; choose another --out", file=sys.stderr)
@@ -107,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=None, help="reproducible keys (default: OS entropy)")
     s.add_argument("--keys", default="paper", choices=("paper", "orthogonal"), help="key distribution")
     s.add_argument("--domain-id", type=int, default=None, help="DDS domain (default: a random one)")
+    s.add_argument("--solver", default="clarabel", choices=("clarabel", "daqp"),
+                   help="the cloud's QP back-end (default: clarabel; daqp needs a positive definite H)")
     s.add_argument("--external-cloud", action="store_true",
                    help="do not start a cloud node: one runs elsewhere on the same domain")
     s.add_argument("--out", required=True)

@@ -31,7 +31,7 @@ All variants see the same trajectory ``x⁺ = A x + B(u + d_k)`` (``model.distur
 with it to ~1e-12 (the accuracy column), so this is, to that precision, each variant's own closed
 loop, and the Theorem 6 relation ``u = first block of Rζ* + r`` holds to far below its error.
 
-BLAS runs single-threaded while the study runs (:func:`single_threaded_blas`): on a shared
+BLAS runs single-threaded while the study runs (``threadpoolctl.threadpool_limits``): on a shared
 2-core machine, multi-threaded OpenBLAS on 100 × 100 matrices is oversubscribed and inflates the
 N = 50 timings several times; the QP solver (Clarabel, qdldl) is single-threaded anyway.
 
@@ -42,21 +42,20 @@ No rclpy import.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import ctypes
 import json
 import math
 import os
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from mpc_privacy_attack.attacks import AttackRefused
 from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_spectrum_attack
@@ -79,7 +78,6 @@ __all__ = [
     "format_table",
     "main",
     "run_rekey_study",
-    "single_threaded_blas",
 ]
 
 #: An exact-spectrum estimate "breaks" an epoch when its relative eigenvalue error is below this.
@@ -105,49 +103,15 @@ class RekeyStudyError(ValueError):
 
 # -- BLAS threads -------------------------------------------------------------------------------
 
-_BLAS_SYMBOLS = (("openblas_get_num_threads", "openblas_set_num_threads"),
-                 ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"))
 
+def _single_threaded_blas() -> threadpool_limits:
+    """``threadpoolctl`` limit of every loaded BLAS (numpy's and scipy's OpenBLAS) to one thread.
 
-def _loaded_openblas() -> list[tuple[Any, Any]]:
-    """``(get, set)`` thread-count functions of every OpenBLAS loaded in this process (Linux)."""
-    try:
-        with open("/proc/self/maps", encoding="utf-8") as fh:
-            paths = sorted({line.split()[-1] for line in fh if "openblas" in line.lower() and ".so" in line})
-    except OSError:
-        return []
-    found = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for get_name, set_name in _BLAS_SYMBOLS:
-            get, set_ = getattr(lib, get_name, None), getattr(lib, set_name, None)
-            if get is not None and set_ is not None:
-                get.restype = ctypes.c_int
-                found.append((get, set_))
-                break
-    return found
-
-
-@contextlib.contextmanager
-def single_threaded_blas() -> Iterator[bool]:
-    """Run the block with every loaded OpenBLAS at one thread, then restore the previous counts.
-
-    Yields whether any OpenBLAS was found (numpy and scipy each bundle their own). The QP sizes
-    here (``Nm ≤ 100``) gain nothing from BLAS threads, and on a loaded machine they lose a lot.
+    Use as a context manager; ``get_original_num_threads()["blas"]`` is ``None`` when no BLAS was
+    loaded. The QP sizes here (``Nm ≤ 100``) gain nothing from BLAS threads, and on a loaded
+    2-core machine they lose a lot.
     """
-    libs = _loaded_openblas()
-    before = [int(get()) for get, _ in libs]
-    for _, set_ in libs:
-        set_(ctypes.c_int(1))
-    try:
-        yield bool(libs)
-    finally:
-        for (_, set_), count in zip(libs, before):
-            set_(ctypes.c_int(count))
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 # -- one variant (a mechanism with its own cloud and eavesdropper) ---------------------------
@@ -444,7 +408,8 @@ def run_rekey_study(*, periods: Sequence[int] = (1, 2, 5, 10, 50), horizons: Seq
     model = load_model()
     t0 = time.perf_counter()
     load_before = os.getloadavg()
-    with single_threaded_blas() as limited:
+    with _single_threaded_blas() as blas:
+        limited = blas.get_original_num_threads().get("blas") is not None
         results = [_run_horizon(model, N, periods, int(steps), seed) for N in horizons]
     return {
         "config": {"periods": list(periods), "horizons": list(horizons), "steps": int(steps), "seed": seed,

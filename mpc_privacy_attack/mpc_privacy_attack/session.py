@@ -43,6 +43,7 @@ class SessionConfig:
     progress: bool = True
     solution_timeout: float = 2.0
     cloud_time_budget: float = 0.0
+    cloud_solver: str = "clarabel"  # the cloud node's ``solver`` parameter: clarabel | daqp
     # Fault injection (issue 7): a fraction of instances lost on the way to the cloud; a cloud
     # outage over [start, stop) steps (node destroyed, then a fresh one started); the
     # eavesdropper and recorder joining at a later step.
@@ -124,7 +125,7 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
         def make_cloud() -> CloudNode:
             return CloudNode(context=ctx, parameter_overrides=params(
                 drop_fraction=config.drop_fraction, drop_seed=config.drop_seed,
-                time_budget=config.cloud_time_budget))
+                time_budget=config.cloud_time_budget, solver=config.cloud_solver))
 
         cloud = make_cloud() if config.cloud else None
         clouds = [cloud] if cloud is not None else []

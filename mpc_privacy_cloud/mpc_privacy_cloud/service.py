@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.qp import ClarabelQPSolver, QPInputError, QPStatus
+from mpc_privacy_cloud.qp import QP_BACKENDS, ClarabelQPSolver, DaqpQPSolver, QPInputError, QPStatus, make_qp_solver
 
 Array = NDArray[np.float64]
 
@@ -84,8 +84,15 @@ class CloudService:
     Parameters
     ----------
     eps, max_iter, time_limit, direct_solve_method:
-        Passed to :class:`~mpc_privacy_cloud.qp.ClarabelQPSolver` (time_limit in seconds is the
-        solver's time budget per instance; exceeding it gives status ``MAX_TIME``).
+        Passed to the back-end (time_limit in seconds is the solver's time budget per instance;
+        exceeding it gives status ``MAX_TIME``). ``direct_solve_method`` is Clarabel's only; for
+        DAQP ``eps`` is the primal feasibility tolerance and ``max_iter`` the working-set changes.
+    backend:
+        ``"clarabel"`` (interior point, any convex H) or ``"daqp"`` (dual active set: exact on
+        its active set and 100–1000× faster on the transformed dense QPs, but it needs H ≻ 0).
+        A structure DAQP refuses (a singular H) falls back to Clarabel for that epoch
+        (:attr:`active_backend`, :attr:`fallback_reason`); the separate form always uses Clarabel
+        (:class:`~mpc_privacy_cloud.separate_mpc.SeparateCloudMPC`).
     """
 
     def __init__(
@@ -95,12 +102,20 @@ class CloudService:
         max_iter: int = 200,
         time_limit: float | None = None,
         direct_solve_method: str = "qdldl",
+        backend: str = "clarabel",
     ) -> None:
+        if backend not in QP_BACKENDS:
+            raise ValueError(f"unknown QP back-end {backend!r}; known: {', '.join(QP_BACKENDS)}")
+        self.backend = backend
+        #: The back-end solving the current epoch (``backend``, or ``"clarabel"`` after a fallback).
+        self.active_backend = backend
+        #: Why the current epoch fell back to Clarabel ("" when it did not).
+        self.fallback_reason = ""
         self._options = {
             "eps": eps, "max_iter": max_iter, "time_limit": time_limit,
             "direct_solve_method": direct_solve_method,
         }
-        self._solver: ClarabelQPSolver | None = None
+        self._solver: ClarabelQPSolver | DaqpQPSolver | None = None
         self.key_epoch: int | None = None
         self.n_vars = 0
         self.n_constraints = 0
@@ -124,6 +139,7 @@ class CloudService:
             raise StructureError(str(exc)) from None
         self._separate = cloud_mpc
         self._solver = None
+        self.active_backend, self.fallback_reason = "clarabel", ""  # SeparateCloudMPC solves with Clarabel
         self.key_epoch = int(handshake.epoch)
         self.n_vars = horizon * handshake.m
         self.n_constraints = cloud_mpc.dense.n_constraints
@@ -141,18 +157,18 @@ class CloudService:
         if self._separate is None or key_epoch != self.key_epoch:
             have = "none" if self.key_epoch is None else str(self.key_epoch)
             return CloudAnswer(instance, key_epoch, NO_STRUCTURE,
-                               message=f"no handshake for key epoch {key_epoch} (have {have})")
+                               message=f"no handshake for key epoch {key_epoch} (have {have})", solver="clarabel")
         try:
             sol = self._separate.solve(SeparateInstance(index=instance, epoch=key_epoch,
                                                         x_tilde=np.asarray(x_tilde, dtype=np.float64)))
         except (SeparateMPCError, QPInputError, ValueError) as exc:
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=str(exc))
+            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=str(exc), solver="clarabel")
         ok = sol.status.ok
         return CloudAnswer(instance=instance, key_epoch=key_epoch, status=sol.status,
                            zeta=sol.u_tilde.reshape(-1) if ok else np.zeros(0),
                            states=sol.x_tilde.reshape(-1) if ok else np.zeros(0),
                            message="" if sol.status is QPStatus.SOLVED else sol.status.value,
-                           solve_time=float(sol.solve_time))
+                           solve_time=float(sol.solve_time), solver="clarabel")
 
     def set_structure(
         self,
@@ -190,11 +206,21 @@ class CloudService:
             raise StructureError("W and O must be sent together")
         if W_ is not None and O_ is not None and (W_.size != G_.shape[0] or O_.shape[0] != G_.shape[0]):
             raise StructureError(f"W and O must have {G_.shape[0]} rows (the rows of G)")
+        active, reason = self.backend, ""
         try:
-            solver = ClarabelQPSolver(Hs, G_, **self._options)
+            if self.backend == "daqp":
+                daqp_opts = {k: v for k, v in self._options.items() if k != "direct_solve_method"}
+                try:
+                    solver = make_qp_solver("daqp", Hs, G_, **daqp_opts)
+                except QPInputError as exc:  # e.g. a singular H: Clarabel handles any convex QP
+                    active, reason = "clarabel", str(exc)
+                    solver = make_qp_solver("clarabel", Hs, G_, **self._options)
+            else:
+                solver = make_qp_solver("clarabel", Hs, G_, **self._options)
         except (QPInputError, ValueError, np.linalg.LinAlgError) as exc:
             raise StructureError(str(exc)) from None
         self._solver = solver
+        self.active_backend, self.fallback_reason = active, reason
         self._separate = None
         self._F, self._W, self._O = F_, W_, O_
         self.key_epoch = int(key_epoch)
@@ -228,10 +254,11 @@ class CloudService:
         if self._solver is None or key_epoch != self.key_epoch:
             have = "none" if self.key_epoch is None else str(self.key_epoch)
             return CloudAnswer(instance, key_epoch, NO_STRUCTURE,
-                               message=f"no structure for key epoch {key_epoch} (have {have})")
+                               message=f"no structure for key epoch {key_epoch} (have {have})",
+                               solver=self.active_backend)
         data = self._instance_data(f, e, x0)
         if isinstance(data, str):
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=data)
+            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=data, solver=self.active_backend)
         f_, e_ = data
         problem = None
         if f_.size != self.n_vars:
@@ -243,12 +270,14 @@ class CloudService:
         elif np.isnan(e_).any() or np.isneginf(e_).any():
             problem = "e contains NaN or -Inf"
         if problem is not None:
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=problem)
+            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=problem,
+                               solver=self.active_backend)
         start = time.perf_counter()
         try:
             res = self._solver.solve(f_, e_)
         except (QPInputError, ValueError) as exc:
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=str(exc))
+            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=str(exc),
+                               solver=self.active_backend)
         wall = time.perf_counter() - start
         return CloudAnswer(
             instance=instance, key_epoch=key_epoch, status=res.status,
@@ -257,4 +286,5 @@ class CloudService:
             objective=float(res.objective), iterations=int(res.iterations),
             solve_time=float(res.solve_time) if res.solve_time > 0 else wall,
             primal_residual=float(res.primal_residual), dual_residual=float(res.dual_residual),
+            solver=self.active_backend,
         )

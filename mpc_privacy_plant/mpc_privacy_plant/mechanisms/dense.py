@@ -26,8 +26,6 @@ Cloud-visible data are :class:`QPStructure` (once per key epoch) and :class:`QPI
 from __future__ import annotations
 
 import logging
-import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -35,9 +33,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mpc_privacy_cloud.dense_mpc import DenseMPC
+from mpc_privacy_plant.mechanisms.epochs import EpochBook, UnknownInstanceError
 from mpc_privacy_plant.mechanisms.keys import (
     DenseKey,
-    KeyGenerationError,
     KeySpec,
     key_spec,
     make_rng,
@@ -66,17 +64,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: How many past key epochs (and issued instances) the proxy keeps for late answers.
-KEEP_EPOCHS = 4
-KEEP_INSTANCES = 64
-
 
 class DenseMechanismError(ValueError):
     """Bad use of a dense mechanism (shapes, options); messages never contain key values."""
-
-
-class UnknownInstanceError(DenseMechanismError, KeyError):
-    """``recover`` for an instance that was never issued or whose epoch has been forgotten."""
 
 
 @dataclass(frozen=True)
@@ -254,7 +244,6 @@ class DenseMechanism:
         self.name = name
         self.variant = variant
         self.send: SendMode = send
-        self.rekey_every = rekey_every
         self.spec = key_spec(spec) if isinstance(spec, str) else spec
         self._rng = make_rng(seed)
         self.N, self.n, self.m = mpc.N, mpc.n, mpc.m
@@ -267,31 +256,26 @@ class DenseMechanism:
             self.G, self.W, self.O = np.zeros((0, nv)), np.zeros(0), np.zeros((0, mpc.n))
         self.constrained = constrained
         self._polisher = KKTPolisher(self.H, self.G) if refine else None
-        self._epochs: OrderedDict[int, _Epoch] = OrderedDict()
-        self._issued: OrderedDict[int, tuple[int, Array]] = OrderedDict()
-        self._digests: set[bytes] = set()
-        self._since_rekey = 0
-        self._next_epoch = 0
-        self.rekey_seconds: list[float] = []
+        self._epochs: EpochBook[_Epoch] = EpochBook(name, rekey_every)
+        self.rekey_seconds = self._epochs.rekey_seconds
         self.rekey()
+
+    @property
+    def rekey_every(self) -> int | None:
+        """Instances per key epoch (``None`` = the key is never renewed)."""
+        return self._epochs.rekey_every
 
     # -- keys -------------------------------------------------------------------------
     def _draw_key(self, epoch: int) -> DenseKey:
+        """One key ``(R, r, P)`` of the variant (identity ``R``, zero ``r``, no ``P`` where it has none)."""
         nv, c = self.H.shape[0], self.G.shape[0]
-        for _ in range(16):
-            if self.variant.affine:
-                R = random_invertible(nv, self.spec, self._rng)
-                r = random_offset(nv, self.spec, self._rng)
-            else:
-                R, r = np.eye(nv), np.zeros(nv)
-            perm = random_permutation(c, self._rng) if self.variant.permute else None
-            key = DenseKey(epoch, R, r, perm)
-            digest = key.digest()
-            trivial = not (self.variant.affine or (self.variant.permute and c > 1))  # nothing random to renew
-            if digest not in self._digests or trivial:
-                self._digests.add(digest)
-                return key
-        raise KeyGenerationError("could not draw a key that differs from every earlier key")
+        if self.variant.affine:
+            R = random_invertible(nv, self.spec, self._rng)
+            r = random_offset(nv, self.spec, self._rng)
+        else:
+            R, r = np.eye(nv), np.zeros(nv)
+        perm = random_permutation(c, self._rng) if self.variant.permute else None
+        return DenseKey(epoch, R, r, perm)
 
     def rekey(self) -> QPStructure:
         """Start a new key epoch (a fresh ``(R, r, P)``); returns the new :class:`QPStructure`.
@@ -299,10 +283,13 @@ class DenseMechanism:
         Computes ``H̃ = RᵀHR``, ``G̃ = PGR`` and the per-epoch parts of ``f̃`` and ``ẽ``
         (eq:gen_trans_param). The previous epochs stay available for late answers.
         """
-        t0 = time.perf_counter()
-        epoch = self._next_epoch
-        self._next_epoch += 1
-        key = self._draw_key(epoch)
+        return self._epochs.start(self._new_epoch).structure
+
+    def _new_epoch(self, epoch: int) -> _Epoch:
+        """Key epoch ``epoch``: a fresh key and what it transforms once (eq:gen_trans_param)."""
+        c = self.G.shape[0]
+        trivial = not (self.variant.affine or (self.variant.permute and c > 1))  # nothing random to renew
+        key = self._epochs.fresh(lambda: self._draw_key(epoch), repeatable=trivial)
         R, r, perm = key.R, key.r, key.perm
         rows = perm if perm is not None else slice(None)
         H_t = R.T @ self.H @ R
@@ -318,22 +305,16 @@ class DenseMechanism:
         )
         RtFt = R.T @ self.F.T if self.send == "f" else None
         f0 = R.T @ (self.H @ r) if self.send == "f" else None
-        self._epochs[epoch] = _Epoch(key, structure, RtFt, f0, e0, Oe)
-        while len(self._epochs) > KEEP_EPOCHS:
-            self._epochs.popitem(last=False)
-        self._since_rekey = 0
-        self.rekey_seconds.append(time.perf_counter() - t0)
-        log.debug("%s: key epoch %d started", self.name, epoch)
-        return structure
+        return _Epoch(key, structure, RtFt, f0, e0, Oe)
 
     @property
     def epoch(self) -> int:
         """The current key epoch id."""
-        return next(reversed(self._epochs))
+        return self._epochs.epoch
 
     def structure(self) -> QPStructure:
         """The current epoch's cloud-visible :class:`QPStructure`."""
-        return self._epochs[self.epoch].structure
+        return self._epochs.current.structure
 
     # -- per step ---------------------------------------------------------------------
     def instance(self, k: int, x_k: Array) -> QPInstance:
@@ -341,13 +322,9 @@ class DenseMechanism:
         x = np.asarray(x_k, dtype=np.float64).reshape(-1)
         if x.size != self.n or not np.all(np.isfinite(x)):
             raise DenseMechanismError(f"x_k must be a finite vector of size {self.n}, got size {x.size}")
-        if self.rekey_every is not None and self._since_rekey >= self.rekey_every:
+        if self._epochs.due():
             self.rekey()
-        self._since_rekey += 1
-        ep = self._epochs[self.epoch]
-        self._issued[int(k)] = (ep.structure.epoch, x.copy())
-        while len(self._issued) > KEEP_INSTANCES:
-            self._issued.popitem(last=False)
+        ep = self._epochs.issue(k, x)
         if self.send == "full":
             return QPInstance(index=int(k), epoch=ep.structure.epoch, x0=x.copy())
         e = ep.e0 + ep.Oe @ x
@@ -364,13 +341,7 @@ class DenseMechanism:
     def recover(self, instance_index: int, zeta: Array) -> Recovered:
         """Map the cloud's ``ζ*`` ``(Nm,)`` of instance ``instance_index`` back: ``z = Rζ* + r``
         (eq:zi_star_F), then polish on the plain problem when enabled."""
-        entry = self._issued.get(int(instance_index))
-        if entry is None:
-            raise UnknownInstanceError(f"instance {instance_index} was not issued (or is too old)")
-        epoch, x = entry
-        ep = self._epochs.get(epoch)
-        if ep is None:
-            raise UnknownInstanceError(f"the key epoch of instance {instance_index} has been discarded")
+        ep, x = self._epochs.lookup(instance_index)
         zeta = np.asarray(zeta, dtype=np.float64).reshape(-1)
         if zeta.size != self.H.shape[0]:
             raise DenseMechanismError(f"zeta must have {self.H.shape[0]} entries, got {zeta.size}")
@@ -383,7 +354,7 @@ class DenseMechanism:
             z = ref.z
             if not ref.refined:
                 log.warning("%s: instance %d: polish fell back (%s)", self.name, instance_index, ref.reason)
-        return Recovered(index=int(instance_index), epoch=epoch, z=z, u0=z[: self.m].copy(),
+        return Recovered(index=int(instance_index), epoch=ep.structure.epoch, z=z, u0=z[: self.m].copy(),
                          z_raw=z_raw, refine=ref)
 
     def conditioning(self) -> Conditioning:

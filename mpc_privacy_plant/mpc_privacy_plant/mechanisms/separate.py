@@ -34,8 +34,6 @@ sequence back by eq:T_input along the plain model and polishes on the plain dens
 from __future__ import annotations
 
 import logging
-import time
-from collections import OrderedDict
 from dataclasses import dataclass
 from itertools import product
 
@@ -51,7 +49,8 @@ from mpc_privacy_cloud.separate_mpc import (
     monomial_indices,
     monomials,
 )
-from mpc_privacy_plant.mechanisms.dense import Recovered, UnknownInstanceError
+from mpc_privacy_plant.mechanisms.dense import Recovered
+from mpc_privacy_plant.mechanisms.epochs import EpochBook
 from mpc_privacy_plant.mechanisms.keys import (
     KeyGenerationError,
     KeySpec,
@@ -77,8 +76,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-KEEP_EPOCHS = 4
-KEEP_INSTANCES = 64
 
 
 class SeparateMechanismError(ValueError):
@@ -223,7 +220,6 @@ class SeparateMechanism:
         self.n, self.m = self.plain.B.shape
         self.p = self.plain.C.shape[0]
         self.spec = key_spec(spec) if isinstance(spec, str) else spec
-        self.rekey_every = rekey_every
         self.lift = lift if self.variant.lift else (0, 0, 0)
         self.degree = degree if self.variant.polynomial else 1
         self.block_diagonal = block_diagonal
@@ -231,13 +227,14 @@ class SeparateMechanism:
         self._rng = make_rng(seed)
         self.dense_plain: DenseMPC = model.dense(N)  # type: ignore[attr-defined]
         self._polisher = KKTPolisher(self.dense_plain.H, self.dense_plain.G) if refine else None
-        self._epochs: OrderedDict[int, tuple[SeparateKey, SeparateHandshake]] = OrderedDict()
-        self._issued: OrderedDict[int, tuple[int, Array]] = OrderedDict()
-        self._digests: set[bytes] = set()
-        self._since_rekey = 0
-        self._next_epoch = 0
-        self.rekey_seconds: list[float] = []
+        self._epochs: EpochBook[tuple[SeparateKey, SeparateHandshake]] = EpochBook(name, rekey_every)
+        self.rekey_seconds = self._epochs.rekey_seconds
         self.rekey()
+
+    @property
+    def rekey_every(self) -> int | None:
+        """Instances per key epoch (``None`` = the key is never renewed)."""
+        return self._epochs.rekey_every
 
     # -- keys -------------------------------------------------------------------------
     def _draw_F(self, G_l: Array) -> Array:
@@ -256,59 +253,48 @@ class SeparateMechanism:
         raise KeyGenerationError("no feedback F keeping (Ã, C̃) observable and the condensed problem well-posed")
 
     def _draw_key(self, epoch: int) -> SeparateKey:
+        """One key of the variant: ``T, G, S`` with random left inverses, ``F``, offsets, bound maps."""
         dn, dm, dp = self.lift
         v = self.variant
-        for _ in range(16):
-            T = random_full_column_rank(self.n + dn, self.n, self.spec, self._rng)
-            G = random_full_column_rank(self.m + dm, self.m, self.spec, self._rng)
-            S = random_full_column_rank(self.p + dp, self.p, self.spec, self._rng)
-            T_l = random_left_inverse(T, self._rng)
-            G_l = random_left_inverse(G, self._rng)
-            S_l = random_left_inverse(S, self._rng)
-            F = self._draw_F(G_l)
-            affine_x = v.affine and not v.polynomial  # eq:nonlinear_input keeps x̃ = Tx, ỹ = Sy
-            r1 = random_offset(T.shape[0], self.spec, self._rng) if affine_x else np.zeros(T.shape[0])
-            r2 = random_offset(G.shape[0], self.spec, self._rng) if v.affine else np.zeros(G.shape[0])
-            r3 = random_offset(S.shape[0], self.spec, self._rng) if affine_x else np.zeros(S.shape[0])
-            F1 = None
-            if v.polynomial:
-                nz = len(monomial_indices(self.n, self.degree))
-                F1 = random_matrix(G.shape[0], nz, self.spec, self._rng)
-            d_u = random_row_scaling(self.m, self._rng)
-            d_y = random_row_scaling(self.p, self._rng)
-            c_u = self._rng.uniform(-1.0, 1.0, self.m) * _finite_scale(self.plain.u_min, self.plain.u_max)
-            c_y = self._rng.uniform(-1.0, 1.0, self.p) * _finite_scale(self.plain.y_min, self.plain.y_max)
-            key = SeparateKey(epoch, T=T, F=F, G=G, S=S, T_l=T_l, G_l=G_l, S_l=S_l, r1=r1, r2=r2, r3=r3,
-                              d_u=d_u, d_y=d_y, c_u=c_u, c_y=c_y, F1=F1)
-            digest = key.digest()
-            if digest not in self._digests:
-                self._digests.add(digest)
-                return key
-        raise KeyGenerationError("could not draw a key that differs from every earlier key")
+        T = random_full_column_rank(self.n + dn, self.n, self.spec, self._rng)
+        G = random_full_column_rank(self.m + dm, self.m, self.spec, self._rng)
+        S = random_full_column_rank(self.p + dp, self.p, self.spec, self._rng)
+        T_l = random_left_inverse(T, self._rng)
+        G_l = random_left_inverse(G, self._rng)
+        S_l = random_left_inverse(S, self._rng)
+        F = self._draw_F(G_l)
+        affine_x = v.affine and not v.polynomial  # eq:nonlinear_input keeps x̃ = Tx, ỹ = Sy
+        r1 = random_offset(T.shape[0], self.spec, self._rng) if affine_x else np.zeros(T.shape[0])
+        r2 = random_offset(G.shape[0], self.spec, self._rng) if v.affine else np.zeros(G.shape[0])
+        r3 = random_offset(S.shape[0], self.spec, self._rng) if affine_x else np.zeros(S.shape[0])
+        F1 = None
+        if v.polynomial:
+            nz = len(monomial_indices(self.n, self.degree))
+            F1 = random_matrix(G.shape[0], nz, self.spec, self._rng)
+        d_u = random_row_scaling(self.m, self._rng)
+        d_y = random_row_scaling(self.p, self._rng)
+        c_u = self._rng.uniform(-1.0, 1.0, self.m) * _finite_scale(self.plain.u_min, self.plain.u_max)
+        c_y = self._rng.uniform(-1.0, 1.0, self.p) * _finite_scale(self.plain.y_min, self.plain.y_max)
+        return SeparateKey(epoch, T=T, F=F, G=G, S=S, T_l=T_l, G_l=G_l, S_l=S_l, r1=r1, r2=r2, r3=r3,
+                           d_u=d_u, d_y=d_y, c_u=c_u, c_y=c_y, F1=F1)
+
+    def _new_epoch(self, epoch: int) -> tuple[SeparateKey, SeparateHandshake]:
+        """Key epoch ``epoch``: a fresh key and its handshake."""
+        key = self._epochs.fresh(lambda: self._draw_key(epoch))
+        return key, handshake_from_key(self.plain, key, mechanism=self.name, degree=self.degree)
 
     def rekey(self) -> SeparateHandshake:
         """Start a new key epoch; returns its cloud-visible handshake."""
-        t0 = time.perf_counter()
-        epoch = self._next_epoch
-        self._next_epoch += 1
-        key = self._draw_key(epoch)
-        hs = handshake_from_key(self.plain, key, mechanism=self.name, degree=self.degree)
-        self._epochs[epoch] = (key, hs)
-        while len(self._epochs) > KEEP_EPOCHS:
-            self._epochs.popitem(last=False)
-        self._since_rekey = 0
-        self.rekey_seconds.append(time.perf_counter() - t0)
-        log.debug("%s: key epoch %d started", self.name, epoch)
-        return hs
+        return self._epochs.start(self._new_epoch)[1]
 
     @property
     def epoch(self) -> int:
         """The current key epoch id."""
-        return next(reversed(self._epochs))
+        return self._epochs.epoch
 
     def handshake(self) -> SeparateHandshake:
         """The current epoch's handshake (transformed model, cost and bound maps)."""
-        return self._epochs[self.epoch][1]
+        return self._epochs.current[1]
 
     # -- per step ---------------------------------------------------------------------
     def instance(self, k: int, x_k: Array) -> SeparateInstance:
@@ -316,16 +302,12 @@ class SeparateMechanism:
         x = np.asarray(x_k, dtype=np.float64).reshape(-1)
         if x.size != self.n or not np.all(np.isfinite(x)):
             raise SeparateMechanismError(f"x_k must be a finite vector of size {self.n}, got size {x.size}")
-        if self.rekey_every is not None and self._since_rekey >= self.rekey_every:
+        if self._epochs.due():
             self.rekey()
-        self._since_rekey += 1
-        key, hs = self._epochs[self.epoch]
+        key, hs = self._epochs.issue(k, x)
         xt = key.T @ x + key.r1
         if self.variant.noise:
             xt = xt + self._kernel_noise(key.T_l, scale=float(np.abs(xt).max(initial=1.0)))
-        self._issued[int(k)] = (hs.epoch, x.copy())
-        while len(self._issued) > KEEP_INSTANCES:
-            self._issued.popitem(last=False)
         return SeparateInstance(index=int(k), epoch=hs.epoch, x_tilde=xt)
 
     def _kernel_noise(self, left_inverse: Array, *, scale: float) -> Array:
@@ -393,13 +375,7 @@ class SeparateMechanism:
         ``solution``: a :class:`SeparateSolution` (inputs and predicted states; the states
         are used, :meth:`inputs_from_pair`) or the bare ``ũ`` sequence ``(N, m̄)``
         (:meth:`inputs_from_transformed`)."""
-        entry = self._issued.get(int(instance_index))
-        if entry is None:
-            raise UnknownInstanceError(f"instance {instance_index} was not issued (or is too old)")
-        epoch, x = entry
-        if epoch not in self._epochs:
-            raise UnknownInstanceError(f"the key epoch of instance {instance_index} has been discarded")
-        key, hs = self._epochs[epoch]
+        (key, hs), x = self._epochs.lookup(instance_index)
         u_t = solution.u_tilde if isinstance(solution, SeparateSolution) else np.asarray(solution, dtype=np.float64)
         u_t = np.asarray(u_t, dtype=np.float64).reshape(-1)
         if u_t.size != self.N * hs.m:
@@ -416,7 +392,7 @@ class SeparateMechanism:
             z = ref.z
             if not ref.refined:
                 log.warning("%s: instance %d: polish fell back (%s)", self.name, instance_index, ref.reason)
-        return Recovered(index=int(instance_index), epoch=epoch, z=z, u0=z[: self.m].copy(), z_raw=z_raw,
+        return Recovered(index=int(instance_index), epoch=hs.epoch, z=z, u0=z[: self.m].copy(), z_raw=z_raw,
                          refine=ref)
 
     def __repr__(self) -> str:

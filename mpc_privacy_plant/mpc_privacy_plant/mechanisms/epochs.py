@@ -1,0 +1,152 @@
+"""Key-epoch bookkeeping shared by the dense and the separate mechanisms (proxy side).
+
+A key epoch is one key with what the proxy derived from it (the cloud-visible structure or
+handshake and the per-epoch parts of the per-step data). :class:`EpochBook` numbers the epochs,
+keeps the last :data:`KEEP_EPOCHS` of them and the last :data:`KEEP_INSTANCES` issued instances
+(for late answers of the cloud), guarantees that no key repeats an earlier one, says when the
+current epoch is used up (Remark "Time-varying transformation": a fresh key every
+``rekey_every`` instances) and records what each rekey cost.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Mapping
+from typing import Protocol, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mpc_privacy_plant.mechanisms.keys import KeyGenerationError
+
+Array = NDArray[np.float64]
+
+__all__ = ["KEEP_EPOCHS", "KEEP_INSTANCES", "EpochBook", "UnknownInstanceError"]
+
+log = logging.getLogger(__name__)
+
+#: How many past key epochs (and issued instances) the proxy keeps for late answers.
+KEEP_EPOCHS = 4
+KEEP_INSTANCES = 64
+#: How many keys :meth:`EpochBook.fresh` draws before it gives up on a key never seen before.
+KEY_TRIES = 16
+
+
+class UnknownInstanceError(ValueError, KeyError):
+    """``recover`` for an instance that was never issued or whose epoch has been forgotten."""
+
+
+class _Digestible(Protocol):
+    def digest(self) -> bytes: ...
+
+
+E = TypeVar("E")
+K = TypeVar("K", bound=_Digestible)
+
+
+class EpochBook(Mapping[int, E]):
+    """The proxy's key epochs: a read-only mapping epoch id → entry ``E`` (oldest first).
+
+    ``name`` labels the debug log; ``rekey_every`` (``None`` = never) is the number of
+    instances an epoch serves before :meth:`due` asks for a new one. ``rekey_seconds`` lists the
+    wall time of every :meth:`start`. Entries hold key material: the book never logs them.
+    """
+
+    def __init__(self, name: str, rekey_every: int | None) -> None:
+        self.name = name
+        self.rekey_every = rekey_every
+        self.rekey_seconds: list[float] = []
+        self._entries: OrderedDict[int, E] = OrderedDict()
+        self._issued: OrderedDict[int, tuple[int, Array]] = OrderedDict()
+        self._digests: set[bytes] = set()
+        self._since_rekey = 0
+        self._next_epoch = 0
+
+    # -- Mapping ----------------------------------------------------------------------
+    def __getitem__(self, epoch: int) -> E:
+        return self._entries[epoch]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __repr__(self) -> str:
+        return f"<EpochBook {self.name} epochs={list(self._entries)} (entries hidden)>"
+
+    # -- epochs -----------------------------------------------------------------------
+    def start(self, build: Callable[[int], E]) -> E:
+        """Open the next epoch: ``build(epoch)`` draws its key and derives its entry.
+
+        The entry becomes :attr:`current`, the oldest epoch beyond :data:`KEEP_EPOCHS` is
+        forgotten, the instance count of :meth:`due` restarts and the time taken is appended
+        to :attr:`rekey_seconds`.
+        """
+        t0 = time.perf_counter()
+        epoch = self._next_epoch
+        self._next_epoch += 1
+        entry = build(epoch)
+        self._entries[epoch] = entry
+        while len(self._entries) > KEEP_EPOCHS:
+            self._entries.popitem(last=False)
+        self._since_rekey = 0
+        self.rekey_seconds.append(time.perf_counter() - t0)
+        log.debug("%s: key epoch %d started", self.name, epoch)
+        return entry
+
+    @property
+    def epoch(self) -> int:
+        """The current key epoch id."""
+        return next(reversed(self._entries))
+
+    @property
+    def current(self) -> E:
+        """The current epoch's entry."""
+        return self._entries[self.epoch]
+
+    def fresh(self, draw: Callable[[], K], *, repeatable: bool = False) -> K:
+        """A key from ``draw()`` whose digest differs from every key this book has accepted.
+
+        ``repeatable=True`` accepts a repeat (a mechanism with nothing random to renew).
+        Raises :class:`KeyGenerationError` after :data:`KEY_TRIES` repeats.
+        """
+        for _ in range(KEY_TRIES):
+            key = draw()
+            digest = key.digest()
+            if digest not in self._digests or repeatable:
+                self._digests.add(digest)
+                return key
+        raise KeyGenerationError("could not draw a key that differs from every earlier key")
+
+    # -- instances --------------------------------------------------------------------
+    def due(self) -> bool:
+        """True when the current epoch has served ``rekey_every`` instances."""
+        return self.rekey_every is not None and self._since_rekey >= self.rekey_every
+
+    def issue(self, k: int, x: Array) -> E:
+        """Record instance ``k`` for the state ``x`` ``(n,)`` (a copy) in the current epoch and
+        return that epoch's entry; the oldest instance beyond :data:`KEEP_INSTANCES` is forgotten."""
+        self._since_rekey += 1
+        epoch = self.epoch
+        self._issued[int(k)] = (epoch, x.copy())
+        while len(self._issued) > KEEP_INSTANCES:
+            self._issued.popitem(last=False)
+        return self._entries[epoch]
+
+    def lookup(self, k: int) -> tuple[E, Array]:
+        """The epoch entry and the state ``x`` ``(n,)`` instance ``k`` was issued with.
+
+        Raises :class:`UnknownInstanceError` when ``k`` was never issued, is too old, or its
+        epoch has been forgotten.
+        """
+        record = self._issued.get(int(k))
+        if record is None:
+            raise UnknownInstanceError(f"instance {k} was not issued (or is too old)")
+        epoch, x = record
+        entry = self._entries.get(epoch)
+        if entry is None:
+            raise UnknownInstanceError(f"the key epoch of instance {k} has been discarded")
+        return entry, x
