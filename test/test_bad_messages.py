@@ -101,3 +101,59 @@ def test_plant_never_applies_nan_or_out_of_bounds(model):
         assert applied is None and reason
     applied, _ = sim.admissible([1.0 + 1e-9, -1.0 - 1e-9])  # rounding at the bound is clipped
     assert np.array_equal(applied, [1.0, -1.0])
+
+
+@pytest.mark.ros
+def test_malformed_messages_do_not_stop_the_nodes(ros_context, tmp_path):
+    """Garbage on the cloud topics reaches the cloud and the eavesdropper: both keep running."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from ros_helpers import spin_until
+
+    from mpc_privacy_attack.eavesdropper_node import EavesdropperNode
+    from mpc_privacy_cloud import topics
+    from mpc_privacy_cloud.cloud_node import CloudNode
+    from mpc_privacy_msgs.msg import Matrix, QPInstance, QPSolution, QPStructure
+
+    cloud = CloudNode(context=ros_context)
+    spy = EavesdropperNode(context=ros_context)
+    src = Node("garbage", context=ros_context)
+    answers: list[QPSolution] = []
+    src.create_subscription(QPSolution, topics.QP_SOLUTION, answers.append, topics.stream_qos())
+    pub_s = src.create_publisher(QPStructure, topics.QP_STRUCTURE, topics.structure_qos())
+    pub_i = src.create_publisher(QPInstance, topics.QP_INSTANCE, topics.stream_qos())
+    executor = SingleThreadedExecutor(context=ros_context)
+    for n in (cloud, spy, src):
+        executor.add_node(n)
+    try:
+        assert spin_until(executor, lambda: pub_i.get_subscription_count() >= 2 and pub_s.get_subscription_count() >= 2)
+        bad = Matrix(rows=3, cols=3, data=[1.0, 2.0])  # rows·cols ≠ len(data)
+        pub_s.publish(QPStructure(key_epoch=1, mechanism="affine_permuted", horizon=0, n_vars=3, n_constraints=0,
+                                  h=bad, g=Matrix(), f=Matrix(), o=Matrix(), w=[]))
+        pub_i.publish(QPInstance(instance=1, key_epoch=1, f=[float("nan")] * 3, e=[], x0=[]))
+        pub_i.publish(QPInstance(instance=2, key_epoch=7, f=[1.0], e=[1.0, 2.0], x0=[]))
+        assert spin_until(executor, lambda: len(answers) >= 2, timeout=10.0)
+        assert all(a.status in (QPSolution.STATUS_INVALID_INPUT, QPSolution.STATUS_NO_STRUCTURE) for a in answers)
+        assert all(len(a.zeta) == 0 for a in answers)
+        assert cloud.rejected >= 1
+        assert sum(getattr(spy, "callback_errors", {}).values()) + len(spy.core.refusals) >= 1
+        assert not spy.published
+    finally:
+        executor.shutdown()
+        for n in (cloud, spy, src):
+            n.destroy_node()
+
+
+@pytest.mark.ros
+def test_proxy_with_a_bad_model_file_stays_unconfigured(ros_context, tmp_path):
+    from mpc_privacy_plant.proxy_node import ProxyNode
+
+    bad = tmp_path / "model.yaml"
+    bad.write_text("discrete: {A: [[1, 2]], B: [[1]], C: [[1]]}\n")
+    from rclpy.parameter import Parameter
+
+    node = ProxyNode(context=ros_context, parameter_overrides=[Parameter("model_file", value=str(bad))])
+    try:
+        assert node.core is None  # configure failed with a logged reason; nothing was activated
+    finally:
+        node.destroy_node()

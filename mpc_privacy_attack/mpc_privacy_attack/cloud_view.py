@@ -14,14 +14,17 @@ def _arr(values: Any) -> np.ndarray:
     return np.asarray(values, dtype=np.float64)
 
 
-def _mat(msg: Any) -> np.ndarray:
-    return _arr(msg.data).reshape(int(msg.rows), int(msg.cols))
+def _mat(msg: Any, field: str) -> np.ndarray:
+    from mpc_privacy_cloud.msg_convert import matrix_from_msg
+
+    return matrix_from_msg(msg, field, allow_empty=True)
 
 
 def structure_view(msg: Any) -> dict[str, Any]:
     """``QPStructure`` → {epoch, mechanism, horizon, H, G, F, O, W}."""
     return {"epoch": int(msg.key_epoch), "mechanism": str(msg.mechanism), "horizon": int(msg.horizon),
-            "H": _mat(msg.h), "G": _mat(msg.g), "F": _mat(msg.f), "O": _mat(msg.o), "W": _arr(msg.w)}
+            "H": _mat(msg.h, "h"), "G": _mat(msg.g, "g"), "F": _mat(msg.f, "f"), "O": _mat(msg.o, "o"),
+            "W": _arr(msg.w)}
 
 
 def instance_view(msg: Any) -> dict[str, Any]:

@@ -18,8 +18,8 @@ from mpc_privacy_attack.cloud_view import handshake_view, instance_view, solutio
 from mpc_privacy_attack.live import EavesdropperCore, Estimate, evaluate
 from mpc_privacy_cloud import topics
 from mpc_privacy_cloud.msg_convert import MessageError, matrix_to_msg
-from mpc_privacy_cloud.ros_main import run_node
-from mpc_privacy_cloud.ros_params import ParameterSet, non_negative
+from mpc_privacy_cloud.ros_main import guarded, run_node
+from mpc_privacy_cloud.ros_params import DYNAMIC, ParameterSet, non_negative
 
 
 class EavesdropperNode(Node):
@@ -30,7 +30,7 @@ class EavesdropperNode(Node):
         self.params = ParameterSet(self, {
             "ground_truth_model_file": ("", "model file to evaluate estimates against ('' = none)", None),
             "state_dimension": (0, "n if the cloud knows it (0 = choose from singular-value gaps)", non_negative),
-            "log_every": (50, "log a compact line every this many estimates of an attack", non_negative),
+            "log_every": (50, "log a compact line every this many estimates of an attack", non_negative, DYNAMIC),
         })
         n = self.params["state_dimension"] or None
         self.core = EavesdropperCore(n=n)
@@ -43,15 +43,14 @@ class EavesdropperNode(Node):
 
         self._msg = AttackEstimate
         self._pub = self.create_publisher(AttackEstimate, topics.ATTACK_ESTIMATE, topics.stream_qos())
-        self.create_subscription(QPStructure, topics.QP_STRUCTURE,
-                                 lambda m: self._emit(self.core.on_structure(structure_view(m))),
-                                 topics.structure_qos())
-        self.create_subscription(SeparateHandshake, topics.SEPARATE_HANDSHAKE, self._on_handshake,
-                                 topics.structure_qos())
-        self.create_subscription(QPInstance, topics.QP_INSTANCE,
-                                 lambda m: self._emit(self.core.on_instance(instance_view(m))), topics.stream_qos())
-        self.create_subscription(QPSolution, topics.QP_SOLUTION,
-                                 lambda m: self._emit(self.core.on_solution(solution_view(m))), topics.stream_qos())
+        handlers = (
+            (QPStructure, topics.QP_STRUCTURE, lambda m: self._emit(self.core.on_structure(structure_view(m)))),
+            (SeparateHandshake, topics.SEPARATE_HANDSHAKE, self._on_handshake),
+            (QPInstance, topics.QP_INSTANCE, lambda m: self._emit(self.core.on_instance(instance_view(m)))),
+            (QPSolution, topics.QP_SOLUTION, lambda m: self._emit(self.core.on_solution(solution_view(m)))),
+        )
+        for msg_type, topic, handler in handlers:
+            self.create_subscription(msg_type, topic, guarded(self, topic, handler), topics.qos_for(topic))
         self.published: list[Estimate] = []
         self._counts: dict[str, int] = {}
         self.get_logger().info("eavesdropper node up")

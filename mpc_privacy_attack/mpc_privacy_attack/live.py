@@ -127,6 +127,11 @@ class EavesdropperCore:
         epoch = int(structure["epoch"])
         if epoch in self._epochs:
             return []
+        N, nv = int(structure["horizon"]), structure["H"].shape[0]
+        if N < 1 or nv == 0 or nv % N or structure["H"].shape != (nv, nv) or structure["G"].shape[1:] not in (
+                (nv,), (0,)):
+            self.refusals["structure"] = f"inconsistent structure of epoch {epoch} (N = {N}, H {structure['H'].shape})"
+            return []
         ep = _Epoch(structure)
         self._epochs[epoch] = ep
         for old in [e for e in self._epochs if e < epoch - 2]:

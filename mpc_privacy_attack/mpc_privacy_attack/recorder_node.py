@@ -16,7 +16,7 @@ from rclpy.node import Node
 
 from mpc_privacy_attack.bag import SessionBagWriter
 from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.ros_main import run_node
+from mpc_privacy_cloud.ros_main import guarded, run_node
 from mpc_privacy_cloud.ros_params import ParameterSet
 
 
@@ -40,7 +40,7 @@ class RecorderNode(Node):
         self.writer = SessionBagWriter(path)
         for topic, msgtype in topics.SESSION_TOPICS.items():
             self.create_subscription(message_class(msgtype), topic,
-                                     lambda data, topic=topic: self._on_message(topic, data),
+                                     guarded(self, topic, lambda data, topic=topic: self._on_message(topic, data)),
                                      topics.qos_for(topic), raw=True)
         self.get_logger().info(f"recorder node up: writing {path}")
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from mpc_privacy_cloud import topics
 from mpc_privacy_cloud.ros_main import confine_discovery
 from mpc_privacy_plant.models import PlantModel, load_model
 
@@ -63,8 +64,8 @@ def pick_domain_id(requested: int | None) -> int:
 
 
 #: Topics that have a publisher from the start of a session (the proxy creates both structure publishers).
-_ALWAYS_PUBLISHED = ("/plant/state", "/plant/control", "/cloud/qp_structure", "/cloud/separate_handshake",
-                     "/cloud/qp_instance", "/cloud/qp_solution")
+_ALWAYS_PUBLISHED = (topics.PLANT_STATE, topics.PLANT_CONTROL, topics.QP_STRUCTURE, topics.SEPARATE_HANDSHAKE,
+                     topics.QP_INSTANCE, topics.QP_SOLUTION)
 
 
 def _wait_for_discovery(executor, nodes: list[Any], timeout: float) -> None:

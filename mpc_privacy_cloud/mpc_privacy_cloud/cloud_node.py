@@ -17,14 +17,19 @@ from rclpy.node import Node
 from mpc_privacy_cloud import topics
 from mpc_privacy_cloud.msg_convert import MessageError, handshake_from_msg, matrix_from_msg, vector_from_msg
 from mpc_privacy_cloud.qp import QP_BACKENDS, QPStatus
-from mpc_privacy_cloud.ros_main import run_node
-from mpc_privacy_cloud.ros_params import ParameterSet, fraction, non_negative, one_of, positive
+from mpc_privacy_cloud.ros_main import guarded, run_node
+from mpc_privacy_cloud.ros_params import DYNAMIC, ParameterSet, fraction, non_negative, one_of, positive
 from mpc_privacy_cloud.service import NO_STRUCTURE, CloudAnswer, CloudService, StructureError
+from mpc_privacy_msgs.msg import QPSolution as _Solution
 
+#: QPStatus (and the service's "no structure") → the QPSolution.STATUS_* constant.
 _STATUS_CODES = {
-    QPStatus.SOLVED: 0, QPStatus.ALMOST_SOLVED: 1, QPStatus.PRIMAL_INFEASIBLE: 2,
-    QPStatus.DUAL_INFEASIBLE: 3, QPStatus.MAX_ITERATIONS: 4, QPStatus.MAX_TIME: 5,
-    QPStatus.NUMERICAL_ERROR: 6, QPStatus.INVALID_INPUT: 7, NO_STRUCTURE: 8,
+    QPStatus.SOLVED: _Solution.STATUS_SOLVED, QPStatus.ALMOST_SOLVED: _Solution.STATUS_ALMOST_SOLVED,
+    QPStatus.PRIMAL_INFEASIBLE: _Solution.STATUS_PRIMAL_INFEASIBLE,
+    QPStatus.DUAL_INFEASIBLE: _Solution.STATUS_DUAL_INFEASIBLE,
+    QPStatus.MAX_ITERATIONS: _Solution.STATUS_MAX_ITERATIONS, QPStatus.MAX_TIME: _Solution.STATUS_MAX_TIME,
+    QPStatus.NUMERICAL_ERROR: _Solution.STATUS_NUMERICAL_ERROR, QPStatus.INVALID_INPUT: _Solution.STATUS_INVALID_INPUT,
+    NO_STRUCTURE: _Solution.STATUS_NO_STRUCTURE,
 }
 
 
@@ -56,9 +61,10 @@ class CloudNode(Node):
             "time_budget": (0.0, "seconds per solve (0 = no limit)", non_negative),
             "direct_solve_method": ("qdldl", "Clarabel's LDL back-end", one_of("qdldl", "faer")),
             "drop_fraction": (0.0, "fault injection for tests: ignore this fraction of instances (0 = none)",
-                              fraction),
+                              fraction, DYNAMIC),
             "drop_seed": (0, "seed of the fault injection's draws", non_negative),
-            "structure_wait": (0.5, "seconds an instance may wait for the structure of its epoch", positive),
+            "structure_wait": (0.5, "seconds an instance may wait for the structure of its epoch", positive,
+                               DYNAMIC),
         })
         self._drop_rng = np.random.default_rng(self.params["drop_seed"])
         self.dropped: list[int] = []
@@ -70,10 +76,10 @@ class CloudNode(Node):
         from mpc_privacy_msgs.msg import QPInstance, QPSolution, QPStructure, SeparateHandshake
 
         self._pub = self.create_publisher(QPSolution, topics.QP_SOLUTION, topics.stream_qos())
-        self.create_subscription(QPStructure, topics.QP_STRUCTURE, self._on_structure, topics.structure_qos())
-        self.create_subscription(SeparateHandshake, topics.SEPARATE_HANDSHAKE, self._on_handshake,
-                                 topics.structure_qos())
-        self.create_subscription(QPInstance, topics.QP_INSTANCE, self._on_instance, topics.stream_qos())
+        for msg_type, topic, handler in ((QPStructure, topics.QP_STRUCTURE, self._on_structure),
+                                         (SeparateHandshake, topics.SEPARATE_HANDSHAKE, self._on_handshake),
+                                         (QPInstance, topics.QP_INSTANCE, self._on_instance)):
+            self.create_subscription(msg_type, topic, guarded(self, topic, handler), topics.qos_for(topic))
         self.rejected = 0
         # Instances of an epoch whose structure has not arrived yet (the two topics are not ordered
         # with respect to each other): answered as soon as it arrives, or after structure_wait.

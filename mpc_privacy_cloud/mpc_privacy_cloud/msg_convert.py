@@ -11,6 +11,7 @@ allocation. No rclpy import (the message classes are plain Python).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -21,6 +22,7 @@ Array = NDArray[np.float64]
 MAX_MATRIX_ENTRIES = 16_000_000
 MAX_VECTOR_ENTRIES = 4_000_000
 MAX_DIMENSION = 100_000
+MAX_DEGREE = 4  # polynomial input maps (eq:nonlinear_input) up to this degree
 
 __all__ = [
     "MAX_DIMENSION",
@@ -162,8 +164,13 @@ def handshake_from_msg(msg):
     p = mats["C"].shape[0]
     if mats["C"].shape != (p, n) or vecs["c_x"].size != n or vecs["c_y"].size != p:
         raise MessageError("c, c_x, c_y: inconsistent with Ã")
-    hs = SeparateHandshake(mechanism=str(msg.mechanism), epoch=int(msg.key_epoch), degree=int(msg.degree),
+    degree, horizon = int(msg.degree), int(msg.horizon)
+    expected_z = math.comb(n + degree, degree) - 1 - n if degree >= 2 else 0
+    if degree < 1 or degree > MAX_DEGREE or z != expected_z:
+        raise MessageError(f"degree: {degree} needs {expected_z} monomials of the {n} states, E_z has {z} "
+                           f"(degrees 1 … {MAX_DEGREE} are accepted)")
+    if not 1 <= horizon or horizon * (n + 1 + m) > MAX_DIMENSION:
+        raise MessageError(f"horizon: {horizon} must be >= 1 and keep the condensed QP within the size cap")
+    hs = SeparateHandshake(mechanism=str(msg.mechanism), epoch=int(msg.key_epoch), degree=degree,
                            **mats, **vecs)
-    if int(msg.horizon) < 1:
-        raise MessageError("horizon: must be >= 1")
-    return hs, int(msg.horizon)
+    return hs, horizon

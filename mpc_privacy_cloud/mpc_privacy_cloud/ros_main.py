@@ -42,3 +42,27 @@ def run_node(factory: Callable[[], object], args: Sequence[str] | None = None) -
             node.destroy_node()  # type: ignore[attr-defined]
         rclpy.try_shutdown()
     return 0
+
+
+def guarded(node, topic: str, callback: Callable[[object], None]) -> Callable[[object], None]:
+    """Wrap a subscription callback so that no message can stop the node.
+
+    An exception a message provokes (a case the validation did not foresee) is counted in
+    ``node.callback_errors[topic]`` and logged, throttled, with its type and text (the texts of
+    this workspace never contain key material); it is never propagated to the executor, where it
+    would end the node — and, in ``mpc-privacy session``, every node on that executor.
+    """
+    from collections import Counter
+
+    if not hasattr(node, "callback_errors"):
+        node.callback_errors = Counter()
+
+    def run(msg: object) -> None:
+        try:
+            callback(msg)
+        except Exception as exc:  # the safety net itself: everything is caught on purpose
+            node.callback_errors[topic] += 1
+            node.get_logger().error(f"{topic}: message dropped ({type(exc).__name__}: {exc})",
+                                    throttle_duration_sec=2.0)
+
+    return run

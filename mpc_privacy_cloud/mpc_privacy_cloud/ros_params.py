@@ -12,6 +12,9 @@ from typing import Any
 
 Validator = Callable[[Any], str | None]  # returns an error text, or None when valid
 
+#: Marks a parameter that may be changed while the node runs (4th element of a spec entry).
+DYNAMIC = object()
+
 
 def positive(value: Any) -> str | None:
     """Validator: a number > 0."""
@@ -36,15 +39,24 @@ def one_of(*choices: str) -> Validator:
 
 
 class ParameterSet:
-    """Declare parameters on ``node`` and validate every later change."""
+    """Declare parameters on ``node`` and validate every later change.
 
-    def __init__(self, node, spec: dict[str, tuple[Any, str, Validator | None]]) -> None:
+    ``spec`` maps a name to ``(default, description, validator)`` or ``(default, description,
+    validator, DYNAMIC)``. Parameters are read-only after start-up (a params file or overrides
+    still set them) unless marked :data:`DYNAMIC`, because the node reads them once; a dynamic
+    one is read at every use, so a change takes effect.
+    """
+
+    def __init__(self, node, spec: dict[str, tuple]) -> None:
         from rcl_interfaces.msg import ParameterDescriptor
 
         self._node = node
-        self._validators = {name: check for name, (_, _, check) in spec.items() if check is not None}
-        for name, (default, description, _) in spec.items():
-            node.declare_parameter(name, default, ParameterDescriptor(description=description))
+        self._validators = {name: entry[2] for name, entry in spec.items() if entry[2] is not None}
+        for name, entry in spec.items():
+            default, description = entry[0], entry[1]
+            dynamic = len(entry) > 3 and entry[3] is DYNAMIC
+            node.declare_parameter(name, default, ParameterDescriptor(description=description,
+                                                                      read_only=not dynamic))
         for name, check in self._validators.items():
             error = check(node.get_parameter(name).value)
             if error:

@@ -73,8 +73,9 @@ def check_hessian(H: Array) -> Array:
         eig = np.linalg.eigvalsh(0.5 * (Hn + Hn.T))
     except np.linalg.LinAlgError:
         raise StructureError("H: eigenvalues did not converge") from None
-    if eig[0] < PSD_TOLERANCE * max(abs(eig[-1]), 1e-300):
-        raise StructureError(f"H is not positive semidefinite (λ_min/λ_max = {eig[0] / eig[-1]:.3g})")
+    top = float(np.max(np.abs(eig)))  # > 0: H ≠ 0 here
+    if eig[0] < PSD_TOLERANCE * top:
+        raise StructureError(f"H is not positive semidefinite (λ_min/|λ|_max = {eig[0] / top:.3g})")
     return 0.5 * H + 0.5 * H.T
 
 

@@ -1,11 +1,11 @@
 """Topic names and the QoS profile of each, chosen explicitly and named (one place for both).
 
-* ``STRUCTURE_QOS`` — the one-off QP structure and the separate-form handshake: reliable and
+* :func:`structure_qos` — the one-off QP structure and the separate-form handshake: reliable and
   transient_local with depth 1, so a cloud, eavesdropper or recorder that (re)joins late still
   receives the structure of the current key epoch.
-* ``STREAM_QOS`` — per-step traffic (state, input, instance, solution): reliable, volatile, a
+* :func:`stream_qos` — per-step traffic (state, input, instance, solution): reliable, volatile, a
   history deep enough that a burst is never dropped by the middleware itself.
-* ``ESTIMATE_QOS`` — the eavesdropper's estimates: reliable, volatile.
+  The eavesdropper's estimates use the stream profile too.
 
 No rclpy import at module level for the names; the profiles are built on first use.
 """

@@ -20,8 +20,8 @@ import numpy as np
 from rclpy.node import Node
 
 from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.ros_main import run_node
-from mpc_privacy_cloud.ros_params import ParameterSet, non_negative, one_of, positive
+from mpc_privacy_cloud.ros_main import guarded, run_node
+from mpc_privacy_cloud.ros_params import DYNAMIC, ParameterSet, non_negative, one_of, positive
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.plant_sim import PlantSimulator
 
@@ -46,12 +46,12 @@ class PlantNode(Node):
         super().__init__(name, **kwargs)
         self.params = ParameterSet(self, {
             "model_file": ("", "YAML model file ('' = the built-in quadruple tank)", None),
-            "scenario": ("", "scenario preset (authors | paper; '' = the model file's)", None),
+            "scenario": ("", "authors | paper ('' = the model file's own)", one_of("", "authors", "paper")),
             "mode": ("lockstep", "lockstep | realtime", one_of("lockstep", "realtime")),
-            "deadline": (2.0, "lockstep: seconds to wait for the input of a step", positive),
+            "deadline": (2.0, "lockstep: seconds to wait for the input of a step", positive, DYNAMIC),
             "time_scale": (1.0, "realtime: speed-up over the model's Ts", positive),
-            "steps": (0, "stop after this many steps (0 = run until shut down)", non_negative),
-            "wait_for_peers": (True, "start only once the proxy subscribes and publishes", None),
+            "steps": (0, "stop after this many steps (0 = run until shut down)", non_negative, DYNAMIC),
+            "wait_for_peers": (True, "start only once the proxy subscribes and publishes", None, DYNAMIC),
         })
         if model is None:
             model = load_model(self.params["model_file"] or None, scenario=self.params["scenario"] or None)
@@ -61,8 +61,10 @@ class PlantNode(Node):
         from mpc_privacy_msgs.msg import ControlInput, PlantState
 
         self._state_msg = PlantState
+        self._source_hold = ControlInput.SOURCE_HOLD
         self._pub = self.create_publisher(PlantState, topics.PLANT_STATE, topics.stream_qos())
-        self._sub = self.create_subscription(ControlInput, topics.PLANT_CONTROL, self._on_control,
+        self._sub = self.create_subscription(ControlInput, topics.PLANT_CONTROL,
+                                             guarded(self, topics.PLANT_CONTROL, self._on_control),
                                              topics.stream_qos())
         self._inputs: dict[int, tuple[np.ndarray, int]] = {}
         self._published_at: float | None = None
@@ -104,7 +106,7 @@ class PlantNode(Node):
         k = self.sim.k
         entry = self._inputs.pop(k, None)
         if entry is None:
-            u, source = self.sim.hold_input(), 2  # ControlInput.SOURCE_HOLD
+            u, source = self.sim.hold_input(), self._source_hold
             self.log.holds += 1
         else:
             u, source = entry

@@ -22,15 +22,16 @@ from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 
 from mpc_privacy_cloud import topics
 from mpc_privacy_cloud.msg_convert import MessageError, handshake_to_msg, matrix_to_msg, vector_from_msg
-from mpc_privacy_cloud.ros_main import run_node
-from mpc_privacy_cloud.ros_params import ParameterSet, non_negative, one_of, positive
+from mpc_privacy_cloud.ros_main import guarded, run_node
+from mpc_privacy_cloud.ros_params import DYNAMIC, ParameterSet, non_negative, one_of, positive
 from mpc_privacy_cloud.separate_mpc import SeparateHandshake
+from mpc_privacy_msgs.msg import QPSolution as _Solution
 from mpc_privacy_plant.mechanisms import MECHANISMS
 from mpc_privacy_plant.mechanisms.dense import QPInstance, QPStructure
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.proxy_core import SOURCE_MPC, Decision, ProxyCore
 
-_SOLVED_CODES = (0, 1)  # QPSolution.STATUS_SOLVED, STATUS_ALMOST_SOLVED
+_SOLVED_CODES = (_Solution.STATUS_SOLVED, _Solution.STATUS_ALMOST_SOLVED)
 
 
 def structure_to_msg(structure: QPStructure, horizon: int):
@@ -79,13 +80,13 @@ class ProxyNode(LifecycleNode):
         super().__init__(name, **kwargs)
         self.params = ParameterSet(self, {
             "model_file": ("", "YAML model file ('' = the built-in quadruple tank)", None),
-            "scenario": ("", "scenario preset (authors | paper; '' = the model file's)", None),
+            "scenario": ("", "authors | paper ('' = the model file's own)", one_of("", "authors", "paper")),
             "horizon": (20, "prediction horizon N", positive),
             "mechanism": ("affine_permuted", "privacy mechanism", one_of(*MECHANISMS)),
             "key_distribution": ("paper", "paper (uniform ±1e3) | orthogonal", one_of("paper", "orthogonal")),
             "rekey_every": (0, "renew the key every this many instances (0 = never)", non_negative),
             "refine": (True, "polish answers on the plain problem (exact in floating point)", None),
-            "solution_timeout": (1.0, "seconds to wait for the cloud before the fallback", positive),
+            "solution_timeout": (1.0, "seconds to wait for the cloud before the fallback", positive, DYNAMIC),
             "seed_file": ("", "file holding the key seed ('' = OS entropy); never published", None),
             "wait_for_cloud": (True, "hold a state until a cloud publishes solutions (no early step is lost)",
                                None),
@@ -97,8 +98,7 @@ class ProxyNode(LifecycleNode):
         self._waiting: dict[int, float] = {}
         self.decisions: list[Decision] = []
         self.solve_times: list[float] = []
-        if autostart:
-            self.trigger_configure()
+        if autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
             self.trigger_activate()
 
     # -- life cycle: the key exists between configure and cleanup ---------------------
@@ -128,11 +128,13 @@ class ProxyNode(LifecycleNode):
                                                     topics.structure_qos())
         self._instance_pub = self.create_publisher(QPInstance, topics.QP_INSTANCE, topics.stream_qos())
         self._control_pub = self.create_publisher(ControlInput, topics.PLANT_CONTROL, topics.stream_qos())
-        self._solution_sub = self.create_subscription(QPSolution, topics.QP_SOLUTION, self._on_solution,
-                                                      topics.stream_qos())
+        self._solution_sub = self.create_subscription(
+            QPSolution, topics.QP_SOLUTION, guarded(self, topics.QP_SOLUTION, self._on_solution),
+            topics.stream_qos())
         self._subs = [
             self._solution_sub,
-            self.create_subscription(PlantState, topics.PLANT_STATE, self._on_state, topics.stream_qos()),
+            self.create_subscription(PlantState, topics.PLANT_STATE, guarded(self, topics.PLANT_STATE, self._on_state),
+                                     topics.stream_qos()),
         ]
         self._deferred_state = None
         self._cloud_seen = False
@@ -167,9 +169,11 @@ class ProxyNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _drop(self) -> None:
-        """Forget the key and every entity created on configure."""
+        """Forget the key (and the seed that would make it again) and every entity created on configure."""
         self._active = False
         self.core = None
+        self._seed = None
+        self._waiting.clear()
         for entity in getattr(self, "_subs", []):
             self.destroy_subscription(entity)
         for attr in ("_structure_pub", "_handshake_pub", "_instance_pub", "_control_pub"):
@@ -217,19 +221,21 @@ class ProxyNode(LifecycleNode):
                                       throttle_duration_sec=2.0)
             self.core.counters.rejections["unexpected solution"] += 1
             return
-        if int(msg.status) == 8:  # STATUS_NO_STRUCTURE: a (re)started cloud missed the structure
+        if int(msg.status) == _Solution.STATUS_NO_STRUCTURE:  # a (re)started cloud missed the structure
             self._publish_structure(self.core.current_structure())
         ok = int(msg.status) in _SOLVED_CODES
         zeta = states = None
+        # The rejection is counted by status code, never by the cloud's free text.
+        reason = f"cloud status {int(msg.status)}"
         if ok:
             try:
                 zeta = vector_from_msg(msg.zeta, "zeta")
                 states = vector_from_msg(msg.states, "states") if len(msg.states) else None
             except MessageError as exc:
-                ok, msg.message = False, str(exc)
+                ok, reason = False, f"malformed solution: {exc}"
         self.solve_times.append(float(msg.solve_time))
         del self._waiting[k]
-        decision = self.core.answer(k, zeta, ok=ok, reason=msg.message or f"status {msg.status}", states=states)
+        decision = self.core.answer(k, zeta, ok=ok, reason=reason, states=states)
         if decision.source != SOURCE_MPC:
             self.get_logger().warning(f"instance {k}: fallback ({decision.reason})", throttle_duration_sec=2.0)
         self._decide(decision)
