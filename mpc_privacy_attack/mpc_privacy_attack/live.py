@@ -52,6 +52,7 @@ SIGN_REFERENCE_INSTANCES = 20
 #: Complete (instance, answer) pairs waited for beyond a missing one before Theorem 6 restarts.
 GAP_PATIENCE = 5
 MAX_ORPHANS = 1000
+KEEP_INSTANCES = 256  # recent instances kept per epoch
 
 
 @dataclass(frozen=True)
@@ -157,6 +158,18 @@ class EavesdropperCore:
             out.extend(self.on_instance(view) if kind == "instance" else self.on_solution(view))
         return out
 
+    @staticmethod
+    def _prune(ep: _Epoch) -> None:
+        """Bound the memory of a long epoch: keep the first instances (the exact attack's) and a
+        window of recent ones (Theorem 6 pairing)."""
+        if len(ep.instances) <= KEEP_INSTANCES:
+            return
+        keep = set(ep.order[:EXACT_SPECTRUM_INSTANCES]) | set(ep.order[-KEEP_INSTANCES:])
+        for k in [k for k in ep.instances if k not in keep]:
+            del ep.instances[k]
+        for k in [k for k in ep.solutions if k not in keep]:
+            del ep.solutions[k]
+
     def _orphan(self, kind: str, view: dict[str, Any]) -> list[Estimate]:
         if len(self._orphans) < MAX_ORPHANS and int(view["epoch"]) > max(self._epochs, default=-1):
             self._orphans.append((kind, view))
@@ -221,6 +234,7 @@ class EavesdropperCore:
                 out.append(self._publish("theorem3", mech, res, len(ep.order), k))
         if ep.theorem6 is not None and ep.solutions:
             out.extend(self._advance_theorem6(ep))
+        self._prune(ep)
         uses_exact = mech in ("permuted", "dense_permuted", "affine") or mech.startswith("affine_permuted")
         # From the first instance of the epoch (the bound widths separate the rows), again at
         # EXACT_SPECTRUM_INSTANCES if that was refused (the bound variation separates them).

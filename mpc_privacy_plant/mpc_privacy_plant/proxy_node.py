@@ -103,6 +103,7 @@ class ProxyNode(LifecycleNode):
 
     # -- life cycle: the key exists between configure and cleanup ---------------------
     def on_configure(self, state: State) -> TransitionCallbackReturn:
+        """Load the model, create the key (ProxyCore) and the publishers and subscriptions."""
         from mpc_privacy_msgs.msg import (
             ControlInput,
             PlantState,
@@ -145,6 +146,7 @@ class ProxyNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
+        """Start serving: publish the structure of the current key epoch."""
         self._active = True
         self._publish_structure(self.core.publish_initial_structure())
         return TransitionCallbackReturn.SUCCESS
@@ -157,14 +159,18 @@ class ProxyNode(LifecycleNode):
         return self._cloud_seen
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        """Stop serving (the key is kept until cleanup); pending instances are forgotten."""
         self._active = False
+        self._waiting.clear()
         return TransitionCallbackReturn.SUCCESS
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        """Drop the key and everything created on configure."""
         self._drop()
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        """Drop the key on the way out."""
         self._drop()
         return TransitionCallbackReturn.SUCCESS
 
