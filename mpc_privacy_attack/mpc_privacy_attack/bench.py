@@ -67,7 +67,7 @@ from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
 from mpc_privacy_attack.attacks import AttackRefused, Theorem5Stream
-from mpc_privacy_attack.live import EavesdropperCore
+from mpc_privacy_attack.live import EXACT_SPECTRUM_INSTANCES, EavesdropperCore
 from mpc_privacy_cloud.qp import ClarabelQPSolver, QPStatus
 from mpc_privacy_cloud.service import CloudService
 from mpc_privacy_plant.closed_loop import ControlStep, run_closed_loop
@@ -441,8 +441,8 @@ def measure_problem(model: PlantModel, N: int, samples: int, rekeys: int, *, bac
         attacks["theorem5"].append((t5_s, t_plain, ok5))
         view = {"instance": k, "epoch": inst.epoch, "f": inst.f, "e": inst.e, "x0": np.zeros(0)}
         out_es, t_es = _timed(lambda view=view: eve.on_instance(view))
-        if any(e.attack == "exact_spectrum" for e in out_es):  # the one-off attack ran in this update
-            exact_spectrum.append((t_es, t_tr, True))
+        if k < EXACT_SPECTRUM_INSTANCES:  # the one-off attack is tried on the first instances of a key
+            exact_spectrum.append((t_es, t_tr, any(e.attack == "exact_spectrum" for e in out_es)))
         if zeta_cloud is not None:
             sol = {"instance": k, "epoch": inst.epoch, "zeta": zeta_cloud, "status": 0, "solve_time": t_tr}
             out6, t6 = _timed(lambda sol=sol: eve.on_solution(sol))
