@@ -72,8 +72,26 @@ def _figures(args: argparse.Namespace) -> int:
     from mpc_privacy_attack.figures import run_figures
 
     result = run_figures(Path(args.out), quick=args.quick)
-    print(json.dumps(result, indent=2, default=str))
+    print(figures_summary(result))
     return 0
+
+
+def figures_summary(result: dict) -> str:
+    """The figures' headline numbers beside the paper's (everything else is in figures.json)."""
+    paper = result["paper"]
+    lines = ["figure | ours | paper"]
+    rmse = result["fig1"]["rmse"]
+    lines.append("1 rmse e_N | " + ", ".join(f"e{N} = {v:.3f}" for N, v in rmse.items()) + " | "
+                 + ", ".join(f"e{N} = {v}" for N, v in paper["rmse"].items()))
+    f2, f3 = result["fig2"], result["fig3"]
+    lines.append(f"2 ε_A, ε_B at N = {f2['at_N']} | {f2['eps_A_at_N']:.3f}, {f2['eps_B_at_N']:.3f} | "
+                 f"< {paper['eps_A_eps_B_below_at_N50']}")
+    lines.append(f"3 zero errors at N = {f3['at_N']} | " + ", ".join(f"{e:.3f}" for e in f3["zeros_rel_error_at_N"])
+                 + f" | < {paper['zeros_rel_error_below_at_N50']}")
+    lines.append("4 Theorem 6 eigenvalue error | " + ", ".join(
+        f"N = {N}: {v['eig_rel_error']:.3f}" for N, v in result["fig4"]["by_N"].items()) + " | approximate")
+    lines.append("files: " + ", ".join(str(p) for p in result["files"].values()))
+    return "\n".join(lines)
 
 
 def _bench(args: argparse.Namespace) -> int:
