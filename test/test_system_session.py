@@ -99,9 +99,12 @@ def test_eavesdropper_equals_the_library_attack_on_the_same_data(tmp_path, model
     N = s["horizon"]
     m = s["H"].shape[0] // N
     p = s["G"].shape[0] // (2 * N) - m
-    lib = exact_spectrum_attack(s["G"], [i["e"] for i in data.instances[:EXACT_SPECTRUM_INSTANCES]], m=m, p=p, N=N)
-    live_exact = live["exact_spectrum"][-1]
+    live_exact = live["exact_spectrum"][0]  # the first estimate (the later one only fixes the global sign)
+    used = live_exact["instances_used"]
+    assert used <= EXACT_SPECTRUM_INSTANCES
+    lib = exact_spectrum_attack(s["G"], [i["e"] for i in data.instances[:used]], m=m, p=p, N=N)
     assert np.array_equal(np.sort_complex(live_exact["eig"]), np.sort_complex(lib.estimates["eigenvalues"]))
+    assert all(e["instances_used"] == used for e in live["exact_spectrum"])
     # The spectrum it claims is the plant's, up to the global sign (relative error ~1e-12 here).
     true = np.linalg.eigvals(model.A)
     assert summary["attack"]["name"] == "exact_spectrum"

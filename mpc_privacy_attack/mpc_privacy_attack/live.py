@@ -82,6 +82,7 @@ class _Epoch:
     instances: dict[int, dict[str, Any]] = field(default_factory=dict)
     order: list[int] = field(default_factory=list)
     exact_done: bool = False
+    exact_used: int = 0  # instances the successful exact-spectrum attack used
     sign_resolved: bool = False
     theorem6: Theorem6Stream | None = None
     theorem3: Theorem3Stream | None = None
@@ -245,6 +246,7 @@ class EavesdropperCore:
                             lambda: exact_spectrum_attack(ep.structure["G"], es, m=m, p=p, N=N, n=self.n))
             ep.exact_done = res is not None or used >= EXACT_SPECTRUM_INSTANCES
             if res is not None:
+                ep.exact_used = used
                 out.append(self._publish("exact_spectrum", mech, res, used, k,
                                          sign_ambiguous=not res.diagnostics.get("global_sign_resolved", False)))
         return out
@@ -290,18 +292,18 @@ class EavesdropperCore:
 
     def _resolve_sign(self, ep: _Epoch, res: AttackResult) -> list[Estimate]:
         """The exact attack leaves a global sign open; Theorem 6's approximate spectrum fixes it."""
-        if not (ep.exact_done and not ep.sign_resolved and ep.theorem6.count >= SIGN_REFERENCE_INSTANCES
+        if not (ep.exact_used and not ep.sign_resolved and ep.theorem6.count >= SIGN_REFERENCE_INSTANCES
                 and "exact_spectrum" in self.latest):
             return []
         ep.sign_resolved = True
         N, m, p = self.dimensions(ep.structure)
-        es = [ep.instances[i]["e"] for i in ep.order[:EXACT_SPECTRUM_INSTANCES]]
+        es = [ep.instances[i]["e"] for i in ep.order[:ep.exact_used]]
         ref = res.estimates["eigenvalues"]
         again = self._run("exact_spectrum", lambda: exact_spectrum_attack(
             ep.structure["G"], es, m=m, p=p, N=N, n=self.n, sign_reference=ref))
         if again is None:
             return []
-        return [self._publish("exact_spectrum", ep.structure["mechanism"], again, EXACT_SPECTRUM_INSTANCES,
+        return [self._publish("exact_spectrum", ep.structure["mechanism"], again, ep.exact_used,
                               ep.last_paired or 0, sign_ambiguous=False)]
 
     # -- helpers ----------------------------------------------------------------------
