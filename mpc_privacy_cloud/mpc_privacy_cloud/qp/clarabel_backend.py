@@ -26,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from mpc_privacy_cloud.qp.result import QPInputError, QPResult, QPStatus
+from mpc_privacy_cloud.qp.result import QPInputError, QPResult, QPStatus, check_options
 
 __all__ = ["ClarabelQPSolver", "solve_qp"]
 
@@ -128,12 +128,7 @@ class ClarabelQPSolver:
             raise QPInputError(f"G must have {H_.shape[0]} columns (the size of H), got {G_.shape[1]}")
         if E_.shape[1] != H_.shape[0]:
             raise QPInputError(f"A_eq must have {H_.shape[0]} columns (the size of H), got {E_.shape[1]}")
-        if not (eps > 0 and math.isfinite(eps)):
-            raise QPInputError(f"eps must be a positive finite number, got {eps}")
-        if max_iter < 1:
-            raise QPInputError(f"max_iter must be >= 1, got {max_iter}")
-        if time_limit is not None and not time_limit > 0:
-            raise QPInputError(f"time_limit must be positive or None, got {time_limit}")
+        check_options(eps, max_iter, time_limit)
         self._G = G_
         self._E = E_
         self.n_variables = int(H_.shape[0])

@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from mpc_privacy_cloud.qp.result import QPInputError, QPResult, QPStatus
+from mpc_privacy_cloud.qp.result import QPInputError, QPResult, QPStatus, check_options
 
 __all__ = ["DAQP_EXIT_FLAGS", "DaqpQPSolver"]
 
@@ -139,12 +139,7 @@ class DaqpQPSolver:
         self._H = _check_hessian(H_)
         if G_.shape[1] != H_.shape[0]:
             raise QPInputError(f"G must have {H_.shape[0]} columns (the size of H), got {G_.shape[1]}")
-        if not (eps > 0 and math.isfinite(eps)):
-            raise QPInputError(f"eps must be a positive finite number, got {eps}")
-        if max_iter < 1:
-            raise QPInputError(f"max_iter must be >= 1, got {max_iter}")
-        if time_limit is not None and not time_limit > 0:
-            raise QPInputError(f"time_limit must be positive or None, got {time_limit}")
+        check_options(eps, max_iter, time_limit)
         import daqp  # a dependency of the cloud (requirements/python.txt); imported when used
 
         self._G = G_
