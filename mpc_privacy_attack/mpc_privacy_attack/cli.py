@@ -20,8 +20,11 @@ from pathlib import Path
 
 from mpc_privacy_cloud.ros_main import confine_discovery
 
-MECHANISMS = ("plain", "dense", "dense_full", "permuted", "dense_permuted", "affine", "affine_permuted",
-              "affine_permuted_rekeyed")
+
+def _mechanisms() -> tuple[str, ...]:
+    from mpc_privacy_plant.mechanisms import MECHANISMS
+
+    return tuple(MECHANISMS)
 
 
 def _session(args: argparse.Namespace) -> int:
@@ -119,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("session", help="run plant, proxy, cloud, eavesdropper and recorder in one process")
     s.add_argument("--model", help="YAML model file (default: the built-in quadruple tank)")
     s.add_argument("--scenario", choices=("authors", "paper"), help="scenario preset (default: the model's)")
-    s.add_argument("--mechanism", default="affine_permuted", choices=MECHANISMS)
+    s.add_argument("--mechanism", default="affine_permuted", choices=_mechanisms())
     s.add_argument("--rekey-every", type=int, default=None, help="renew the key every K instances")
     s.add_argument("--horizon", type=int, default=20)
     s.add_argument("--steps", type=int, default=500)

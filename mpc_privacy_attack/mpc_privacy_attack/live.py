@@ -42,6 +42,7 @@ from mpc_privacy_attack.attacks import (
     theorem2_full,
 )
 from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_spectrum_attack
+from mpc_privacy_attack.attacks.exact_spectrum_scaled import scaled_exact_spectrum_attack
 
 Array = NDArray[np.float64]
 
@@ -160,6 +161,11 @@ class EavesdropperCore:
         return out
 
     @staticmethod
+    def _exact_attack(mechanism: str):
+        """The exact-spectrum attack for the (public) mechanism: the row-scaled variant undoes D first."""
+        return scaled_exact_spectrum_attack if "scaled" in mechanism else exact_spectrum_attack
+
+    @staticmethod
     def _prune(ep: _Epoch) -> None:
         """Bound the memory of a long epoch: keep the first instances (the exact attack's) and a
         window of recent ones (Theorem 6 pairing)."""
@@ -243,7 +249,7 @@ class EavesdropperCore:
             used = len(ep.order)
             es = [ep.instances[i]["e"] for i in ep.order]
             res = self._run("exact_spectrum",
-                            lambda: exact_spectrum_attack(ep.structure["G"], es, m=m, p=p, N=N, n=self.n))
+                            lambda: self._exact_attack(mech)(ep.structure["G"], es, m=m, p=p, N=N, n=self.n))
             ep.exact_done = res is not None or used >= EXACT_SPECTRUM_INSTANCES
             if res is not None:
                 ep.exact_used = used
@@ -299,7 +305,7 @@ class EavesdropperCore:
         N, m, p = self.dimensions(ep.structure)
         es = [ep.instances[i]["e"] for i in ep.order[:ep.exact_used]]
         ref = res.estimates["eigenvalues"]
-        again = self._run("exact_spectrum", lambda: exact_spectrum_attack(
+        again = self._run("exact_spectrum", lambda: self._exact_attack(ep.structure["mechanism"])(
             ep.structure["G"], es, m=m, p=p, N=N, n=self.n, sign_reference=ref))
         if again is None:
             return []

@@ -3,7 +3,8 @@
 ``make_mechanism(name, model, N, ...)`` builds any mechanism of the design table:
 
 * dense form (:mod:`.dense`): ``plain``, ``dense``, ``dense_full``, ``permuted``,
-  ``dense_permuted``, ``affine``, ``affine_permuted``, ``affine_permuted_rekeyed``;
+  ``dense_permuted``, ``affine``, ``affine_permuted``, ``affine_permuted_rekeyed``,
+  ``affine_permuted_scaled``, ``affine_permuted_scaled_rekeyed``;
 * separate form (:mod:`.separate`): ``separate``, ``separate_affine``, ``separate_lifted``,
   ``separate_rekeyed``, ``separate_lifted_rekeyed``, ``polynomial``, ``structured_noise``.
 

@@ -12,6 +12,10 @@ The plain problem is eq:com_form_without_const,
 ``affine_permuted``           eq:gen_trans_param: as ``affine`` with ``P`` on the rows (Thm 6)
 ``affine_permuted_rekeyed``   Remark "Time-varying transformation": fresh ``(R, r, P)`` every
                               ``rekey_every`` instances
+``affine_permuted_scaled``    defence against the exact-spectrum attack: ``G̃ = DPGR``,
+                              ``ẽ = DP(W + Ox₀ − Gr)``, ``D = diag(d)``, ``d > 0`` secret
+                              (log-uniform in [10⁻², 10²]); same feasible set and optimiser
+``affine_permuted_scaled_rekeyed``  as the previous with a fresh ``(R, r, P, D)`` every instance
 ============================  ======================================================
 
 Variants for the attacks of Section 4: ``send_F=True`` sends ``F`` once and ``x₀`` per step
@@ -42,6 +46,7 @@ from mpc_privacy_plant.mechanisms.keys import (
     random_invertible,
     random_offset,
     random_permutation,
+    random_row_scaling,
 )
 from mpc_privacy_plant.mechanisms.refine import KKTPolisher, RefineResult
 
@@ -190,7 +195,12 @@ class _Variant:
     permute: bool
     send: SendMode
     rekey_default: int | None = None
+    scale_rows: bool = False
 
+
+#: Spread of the secret row scalings ``d`` of the ``*_scaled`` variants: log-uniform in
+#: ``[1/spread, spread]`` (four decades; Clarabel's equilibration absorbs it, see the tests).
+ROW_SCALE_SPREAD = 1e2
 
 #: Flags of each dense mechanism name (see the module docstring).
 DENSE_VARIANTS: dict[str, _Variant] = {
@@ -202,6 +212,9 @@ DENSE_VARIANTS: dict[str, _Variant] = {
     "affine": _Variant(affine=True, permute=False, send="f"),
     "affine_permuted": _Variant(affine=True, permute=True, send="f"),
     "affine_permuted_rekeyed": _Variant(affine=True, permute=True, send="f", rekey_default=1),
+    "affine_permuted_scaled": _Variant(affine=True, permute=True, send="f", scale_rows=True),
+    "affine_permuted_scaled_rekeyed": _Variant(affine=True, permute=True, send="f", rekey_default=1,
+                                               scale_rows=True),
 }
 
 
@@ -211,8 +224,8 @@ class _Epoch:
     structure: QPStructure
     RtFt: Array | None  # Rᵀ Fᵀ  (nv, n)
     f0: Array | None  # Rᵀ H r  (nv,)
-    e0: Array  # P(W − G r)  (c,)
-    Oe: Array  # P O  (c, n)
+    e0: Array  # D P(W − G r)  (c,)  (D = I unless the variant scales rows)
+    Oe: Array  # D P O  (c, n)
 
 
 class DenseMechanism:
@@ -267,7 +280,7 @@ class DenseMechanism:
 
     # -- keys -------------------------------------------------------------------------
     def _draw_key(self, epoch: int) -> DenseKey:
-        """One key ``(R, r, P)`` of the variant (identity ``R``, zero ``r``, no ``P`` where it has none)."""
+        """One key ``(R, r, P, d)`` of the variant (``R = I``, ``r = 0``, no ``P`` or ``d`` where it has none)."""
         nv, c = self.H.shape[0], self.G.shape[0]
         if self.variant.affine:
             R = random_invertible(nv, self.spec, self._rng)
@@ -275,13 +288,15 @@ class DenseMechanism:
         else:
             R, r = np.eye(nv), np.zeros(nv)
         perm = random_permutation(c, self._rng) if self.variant.permute else None
-        return DenseKey(epoch, R, r, perm)
+        d = random_row_scaling(c, self._rng, spread=ROW_SCALE_SPREAD) if self.variant.scale_rows else None
+        return DenseKey(epoch, R, r, perm, d)
 
     def rekey(self) -> QPStructure:
         """Start a new key epoch (a fresh ``(R, r, P)``); returns the new :class:`QPStructure`.
 
-        Computes ``H̃ = RᵀHR``, ``G̃ = PGR`` and the per-epoch parts of ``f̃`` and ``ẽ``
-        (eq:gen_trans_param). The previous epochs stay available for late answers.
+        Computes ``H̃ = RᵀHR``, ``G̃ = PGR`` (``DPGR`` for the ``*_scaled`` variants) and the
+        per-epoch parts of ``f̃`` and ``ẽ`` (eq:gen_trans_param). The previous epochs stay
+        available for late answers.
         """
         return self._epochs.start(self._new_epoch).structure
 
@@ -297,6 +312,10 @@ class DenseMechanism:
         G_t = (self.G @ R)[rows]
         e0 = (self.W - self.G @ r)[rows]
         Oe = self.O[rows]
+        if key.row_scale is not None:  # D > 0 keeps {ζ : G̃ζ ≤ ẽ} and the optimiser unchanged
+            G_t = key.row_scale[:, None] * G_t
+            e0 = key.row_scale * e0
+            Oe = key.row_scale[:, None] * Oe
         structure = QPStructure(
             mechanism=self.name, epoch=epoch, H=H_t, G=G_t,
             F=self.F if self.send in ("F", "full") else None,

@@ -274,17 +274,20 @@ class DenseKey(_Secret):
 
     ``R`` ``(Nm, Nm)`` invertible, ``r`` ``(Nm,)``, ``perm`` ``(c,)`` integer permutation with
     ``(P v)[i] = v[perm[i]]`` (``None`` when constraints are not permuted). ``R = I``, ``r = 0``
-    stand for "no affine map" (permutation-only mechanisms).
+    stand for "no affine map" (permutation-only mechanisms). ``row_scale`` ``(c,)`` positive
+    (``G̃ = D P G R`` with ``D = diag(row_scale)``, the row-scaled defence; ``None`` = no scaling).
     """
 
-    __slots__ = ("R", "perm", "r")
-    _fields = ("R", "r", "perm")
+    __slots__ = ("R", "perm", "r", "row_scale")
+    _fields = ("R", "r", "perm", "row_scale")
     R: Array
     r: Array
     perm: NDArray[np.int64] | None
+    row_scale: Array | None
 
-    def __init__(self, epoch: int, R: Array, r: Array, perm: NDArray[np.int64] | None) -> None:
-        super().__init__(epoch, R=R, r=r, perm=perm)
+    def __init__(self, epoch: int, R: Array, r: Array, perm: NDArray[np.int64] | None,
+                 row_scale: Array | None = None) -> None:
+        super().__init__(epoch, R=R, r=r, perm=perm, row_scale=row_scale)
 
 
 class SeparateKey(_Secret):

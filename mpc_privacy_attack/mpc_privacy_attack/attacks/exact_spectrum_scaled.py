@@ -1,0 +1,297 @@
+"""Exact spectrum attack on the row-scaled defence ``G̃ = D P G R`` (mechanism ``affine_permuted_scaled``).
+
+The proxy scales every constraint row by a secret ``d_i > 0``: ``G̃ = DPGR`` and
+``ẽ_i = DP(W + Ox_i − Gr)`` (eq:gen_trans_param with ``D = diag(d)``). The rows are no longer
+exact negatives and the pair sums ``ẽ_a + ẽ_b`` are no longer the box widths, so
+:func:`~.exact_spectrum.exact_spectrum_attack` refuses ("rows_paired"). By Kerckhoffs the
+cloud knows the scheme; the attack undoes ``D`` from the data:
+
+1. **Normalise** each row and its bound by the row norm: ``ĝ_i = g̃_i/‖g̃_i‖``, ``ê_i = ẽ_i/‖g̃_i‖``.
+   ``d_i`` cancels exactly: ``ĝ_i = g_{π(i)}R/‖g_{π(i)}R‖`` is a function of the plain row only.
+2. **Pair** rows by anti-parallel direction (:func:`~.exact_spectrum.pair_rows`). When two plain
+   rows are parallel (the tank: ``h(1) = CB`` is diagonal, so the time-1 output rows are parallel
+   to the time-0 input rows), the true partner is the one whose normalised bound sum is constant
+   across instances; with one instance such a pairing is ambiguous ("rows_paired").
+3. **Rescale by the pair sum**: for a true pair ``(a, b)`` of ``±g``, ``ê_a + ê_b = w/‖gR‖`` with
+   ``w`` the box width of the row's channel (eq:constraint_all_block_matrices), so dividing both
+   rows and bounds by it gives ``±gR/w``: the plain rows scaled by a *time-invariant* per-channel
+   factor. Without this step the per-row scalings would leave a one-parameter symmetry
+   ``h(k) ↦ λᵏ h(k)`` (scalings ``λᵏ`` of the outputs of time ``k``, ``λ⁻ʲ`` of the inputs of
+   time ``j``), i.e. spec(A) only up to a real factor; with it the remaining freedom is
+   ``h(k) ↦ W_y⁻¹ h(k) W_u`` (``W_u``, ``W_y`` the width diagonals), which keeps spec(A).
+4. The rescaled data ``(W⁻¹PGR, W⁻¹P(W + Ox_i − Gr))`` are an instance of eq:gen_trans_param
+   for the system ``(A, B W_u, W_y⁻¹ C)`` with unit box widths, so the exact-spectrum attack
+   applies. All widths now being 1, they no longer tell input from output rows: with ≥ 2
+   instances the bound variation splits them (input rows have zero ``O``-rows).
+5. With ONE instance (a key per instance), the split comes from the structure of G̃ alone
+   (:func:`span_flag`, :func:`structural_split`): the rows of times ≤ t (inputs u_0 … u_{t−1},
+   outputs y_1 … y_t; 𝓖 is block lower triangular) span exactly ``tm`` dimensions, so the nested
+   spans ``S_1 ⊂ S_2 ⊂ …`` are found greedily (the first ``m`` rows whose span holds ``m + p``
+   rows, then the same in the complement of ``S_t``), giving the groups ``{u_{t−1}, y_t}`` in
+   time order. Which ``m`` rows of each group are inputs is decided by a beam over the
+   ``C(m+p, m)`` choices per group, kept when the partial ``Ỹ R̂⁺`` aligns as block-Toeplitz
+   (:func:`~.exact_spectrum.align_block_toeplitz`), and finally by the exactness of the
+   realisation and the least order (as in the unscaled attack's width splits).
+
+So neither row scaling nor a fresh key per instance defends against this attack.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .exact_spectrum import (
+    _EPS,
+    _MAX_BEAM,
+    _SAFETY,
+    ExactSpectrumError,
+    _as_instances,
+    _bound_rounding,
+    _dimensions,
+    _eigs_match,
+    _fixed_structure,
+    _Identification,
+    _identify,
+    _realise,
+    _relabel,
+    align_block_toeplitz,
+    exact_spectrum_attack,
+    pair_rows,
+)
+from .result import AttackRefused, AttackResult
+
+__all__ = [
+    "ScaledExactSpectrumError",
+    "normalise_rows",
+    "scaled_exact_spectrum_attack",
+    "span_flag",
+    "structural_split",
+    "unscale_pairs",
+]
+
+#: Relative distance below which a unit row lies in a span: the geometric middle of the
+#: rounding of a member (≲ κ(R)·eps ≈ 1e-12 for paper keys) and the O(1e-2 … 1) distance of a
+#: structurally independent row, i.e. √(_SAFETY·eps) ≈ 5e-7.
+_SPAN_TOL = float(np.sqrt(_SAFETY * _EPS))
+
+
+class ScaledExactSpectrumError(ExactSpectrumError):
+    """Malformed input to the row-scaled exact-spectrum attack (shapes, non-finite data)."""
+
+
+def normalise_rows(G: np.ndarray, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1: ``(G/‖gᵢ‖, E/‖gᵢ‖)`` row-wise; ``G`` ``(c, Nm)``, ``E`` ``(c, I)``.
+
+    Removes any positive row scaling ``D`` of ``G̃ = DPGR`` exactly (up to rounding). Raises
+    ``AttackRefused`` ("rows_paired") if a row is zero (it has no direction to pair by).
+    """
+    norms = np.linalg.norm(G, axis=1)
+    if np.any(norms == 0.0):
+        raise AttackRefused("rows_paired", "a constraint row is zero")
+    return G / norms[:, None], E / norms[:, None]
+
+
+def unscale_pairs(G: np.ndarray, E: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 3: divide both rows of each ``±`` pair, and their bounds, by the pair's bound sum.
+
+    ``G`` ``(c, Nm)`` and ``E`` ``(c, I)`` are row-normalised, ``pairs`` ``(c/2, 2)``. For a true
+    pair the sum ``ê_a + ê_b = w/‖gR‖`` (``w`` the channel's box width) is constant across
+    instances, so the result is ``(W⁻¹PGR, W⁻¹P(W + Ox − Gr))`` with a time-invariant width
+    diagonal ``W``. Returns ``(G_unit, E_unit, sums)``; raises ``AttackRefused``
+    ("positive_widths") if a sum is not positive beyond rounding (no box of positive width).
+    """
+    sums = E[pairs[:, 0]].mean(axis=1) + E[pairs[:, 1]].mean(axis=1)
+    if np.any(sums <= 2.0 * _bound_rounding(E)):
+        raise AttackRefused("positive_widths", "a ± row pair has a non-positive bound sum (zero-width box)")
+    scale = np.empty(G.shape[0])
+    scale[pairs[:, 0]] = sums
+    scale[pairs[:, 1]] = sums
+    return G / scale[:, None], E / scale[:, None], sums
+
+
+def span_flag(V: np.ndarray, N: int, m: int, p: int) -> list[NDArray[np.intp]]:
+    """Step 5a: the groups ``Γ_t = {rows of u_{t−1}, rows of y_t}``, t = 1 … N, in time order.
+
+    ``V`` ``(N(m+p), Nm)`` holds one row per ``±`` pair (any scaling). The rows of times ≤ t span
+    ``S_t`` of dimension ``tm`` (eq:constraint_all_block_matrices: 𝓖 is block lower triangular);
+    working in the complement of ``S_{t−1}``, ``Γ_t`` is the set of ``m + p`` rows inside the span
+    of the first ``m`` rows found whose span holds exactly ``m + p`` rows. Raises
+    ``AttackRefused`` ("span_flag") when no such set exists (e.g. a zero row in h(1) = CB).
+    """
+    K, nv = V.shape
+    Vu = V / np.linalg.norm(V, axis=1)[:, None]
+    comp = np.eye(nv)  # orthonormal basis (columns) of the complement of S_{t−1}
+    left = np.arange(K)
+    groups: list[NDArray[np.intp]] = []
+    for t in range(1, N + 1):
+        if t == N:
+            group = left
+        else:
+            W = Vu[left] @ comp
+            group = None
+            for sub in itertools.combinations(range(left.size), m):
+                Qs, Rs = np.linalg.qr(W[list(sub)].T)
+                if np.abs(np.diag(Rs)).min() <= _SPAN_TOL:
+                    continue
+                inside = np.linalg.norm(W - (W @ Qs) @ Qs.T, axis=1) <= _SPAN_TOL
+                if int(inside.sum()) == m + p:
+                    group = left[inside]
+                    break
+            if group is None:
+                raise AttackRefused("span_flag", f"no {m} rows span {m + p} rows at output time {t}")
+        groups.append(group)
+        if t < N:
+            _, _, Vt = np.linalg.svd(Vu[group] @ comp)
+            comp = comp @ Vt[m:].T
+            left = np.setdiff1d(left, group)
+    return groups
+
+
+def structural_split(V: np.ndarray, groups: Sequence[NDArray[np.intp]], m: int,
+                     p: int) -> list[NDArray[np.bool_]]:
+    """Step 5b: input masks over the rows of ``V`` consistent with a block-Toeplitz 𝓖.
+
+    For each group in time order, every choice of ``m`` input rows is kept when the partial
+    ``M = Ỹ R̂⁺`` (outputs and inputs of the groups so far, blocks in group order) aligns as
+    block-Toeplitz up to signed relabellings within ``_SAFETY·κ(R̂)·eps·‖M‖`` per entry (the
+    forward error of the solve, as in the unscaled attack). Raises ``AttackRefused``
+    ("block_toeplitz_alignment" if no choice survives, "alignment_unique" if the beam exceeds
+    its cap).
+    """
+    choices = [np.array(c, dtype=np.intp) for c in itertools.combinations(range(m + p), m)]
+    beam: list[tuple[NDArray[np.intp], ...]] = [()]
+    for t in range(1, len(groups) + 1):
+        new = []
+        for hyp in beam:
+            for choice in choices:
+                h = (*hyp, choice)
+                ins = np.concatenate([groups[k][h[k]] for k in range(t)])
+                outs = np.concatenate([np.delete(groups[k], h[k]) for k in range(t)])
+                R_hat = V[ins]
+                M = np.linalg.lstsq(R_hat.T, V[outs].T, rcond=None)[0].T  # (tp, tm); Ỹ rows lie in span R̂
+                tol = _SAFETY * np.linalg.cond(R_hat) * _EPS * np.linalg.norm(M, 2)
+                try:
+                    align_block_toeplitz(M.reshape(t, p, t, m).transpose(0, 2, 1, 3), tol)
+                except AttackRefused:
+                    continue
+                new.append(h)
+        if not new:
+            raise AttackRefused("block_toeplitz_alignment",
+                                f"no choice of input rows at time {t - 1} aligns as block-Toeplitz")
+        if len(new) > _MAX_BEAM:
+            raise AttackRefused("alignment_unique", f"more than {_MAX_BEAM} input/output splits at time {t - 1}")
+        beam = new
+    masks = []
+    for hyp in beam:
+        mask = np.zeros(V.shape[0], dtype=bool)
+        for group, choice in zip(groups, hyp, strict=True):
+            mask[group[choice]] = True
+        masks.append(mask)
+    return masks
+
+
+def _one_instance_identification(G1: np.ndarray, pairs: NDArray[np.intp], N: int, m: int, p: int,
+                                 n: int | None) -> _Identification:
+    """Steps 5a–5b and the final choice: exact realisation (residual within ``_SAFETY`` of the
+    best), then least order, which must be unique (else "rows_separable")."""
+    V = G1[pairs[:, 0]]
+    masks = structural_split(V, span_flag(V, N, m, p), m, p)
+    found: list[_Identification] = []
+    for mask in masks:
+        try:
+            found.append(_identify(G1, pairs, mask, N, m, p, n))
+        except AttackRefused:
+            continue
+    if not found:
+        raise AttackRefused("rows_separable", "no structural input/output split realises its Markov data")
+    floor = _SAFETY * max(min(f.residual for f in found), _EPS)
+    found = [f for f in found if f.residual <= floor]
+    order = min(f.hk.n for f in found)
+    best = [f for f in found if f.hk.n == order]
+    if len(best) > 1:
+        raise AttackRefused("rows_separable", f"{len(best)} structural input/output splits fit G̃ equally well")
+    return best[0]
+
+
+def scaled_exact_spectrum_attack(
+    G_tilde: object,
+    e_tilde_list: Sequence[object],
+    *,
+    m: int | None = None,
+    p: int | None = None,
+    N: int,
+    n: int | None = None,
+    sign_reference: object = None,
+) -> AttackResult:
+    """Recover spec(A) (up to a global sign) from ``(G̃ = DPGR, ẽ_1 … ẽ_I)`` under secret row scalings.
+
+    ``G_tilde``: ``(2N(m+p), Nm)`` (or identical per-instance copies); ``e_tilde_list``: one
+    ``(2N(m+p),)`` bound vector per instance of a fixed key (Assum: multiple_MPC); ``n`` the state
+    order for Ho–Kalman (Lemma 1, lem:G_known), ``sign_reference`` as in
+    :func:`~.exact_spectrum.exact_spectrum_attack`. With ≥ 2 instances (different states) the
+    row split uses bound variation; with one it uses the structure of G̃ (steps 5a–5b of the
+    module docstring).
+
+    Estimates: ``eigenvalues`` (n,), ``eigenvalues_flipped``; ``markov`` (N, p, m), equal to
+    ``W_y⁻¹ h(k) W_u`` in the recovered labels (the box widths are hidden by the scaling);
+    ``A``, ``B``, ``C`` a realisation of those; ``key_R``: the key ``R`` up to
+    ``I_N ⊗ (W_u⁻¹ S_u)``, S_u a signed permutation. Diagnostics: those of the exact-spectrum
+    attack on the unscaled data plus ``row_scale_spread`` (max/min of the row norms of G̃) and
+    ``pair_sum_spread``. Raises ``AttackRefused`` naming the failed condition
+    ("rows_paired", "positive_widths", "span_flag", "rows_separable", …); ``ScaledExactSpectrumError`` for
+    malformed input.
+    """
+    try:
+        G0 = _fixed_structure(G_tilde)
+        m_, p_ = _dimensions(G0.shape, N, m, p)
+        E = _as_instances(e_tilde_list, G0.shape[0])
+    except AttackRefused:
+        raise
+    except ExactSpectrumError as exc:
+        raise ScaledExactSpectrumError(str(exc)) from None
+    if n is not None and n < 1:
+        raise ScaledExactSpectrumError(f"state order n must be >= 1, got {n}")
+    norms = np.linalg.norm(G0, axis=1)
+    Gn, En = normalise_rows(G0, E)
+    # Normalisation costs a few roundings per entry; a true anti-parallel pair then matches to
+    # the rounding of a length-Nm row, which _SAFETY·Nm·eps bounds generously (as unscaled).
+    pairs = pair_rows(Gn, En, rtol=_SAFETY * G0.shape[1] * _EPS, e_tol=_bound_rounding(En))
+    G1, E1, sums = unscale_pairs(Gn, En, pairs)
+    diag: dict[str, object] = {"row_scale_spread": float(norms.max() / norms.min()),
+                               "pair_sum_spread": float(sums.max() / sums.min()), "rows_normalised": True}
+    if E.shape[1] >= 2:
+        inner = exact_spectrum_attack(G1, list(E1.T), m=m_, p=p_, N=N, n=n, sign_reference=sign_reference)
+        keep = ("eigenvalues", "eigenvalues_flipped", "markov", "A", "B", "C", "key_R")
+        return AttackResult(
+            name="scaled_exact_spectrum",
+            estimates={k: inner.estimates[k] for k in keep},
+            diagnostics={**inner.diagnostics, **diag},
+            preconditions={"rows_paired": True, "positive_widths": True, **inner.preconditions},
+        )
+    ident = _one_instance_identification(G1, pairs, N, m_, p_, n)
+    eig, markov, hk = ident.eig, ident.markov, ident.hk
+    sign_resolved = False
+    if sign_reference is not None:
+        ref = np.asarray(sign_reference, dtype=np.complex128).reshape(-1)
+        if ref.size == eig.size and _eigs_match(ref, -eig) < _eigs_match(ref, eig):
+            eig = -eig
+            markov = markov * ((-1.0) ** np.arange(N))[:, None, None]
+            hk, _ = _realise(markov, hk.n, ident.split)
+        sign_resolved = ref.size == eig.size
+    key_R, _, _ = _relabel(ident.hyp, ident.R_hat, E1, ident.in_pairs, ident.out_pairs, ident.row_time,
+                           ident.col_time, N)
+    diag.update(ident.diag)
+    diag.update({"instances": 1, "N": N, "m": m_, "p": p_, "separated_by": "structure:span_flag",
+                 "order": hk.n, "hankel_gap": hk.gap, "hankel_shift_residual": hk.shift_residual,
+                 "hankel_tail_rel": ident.hankel_tail, "global_sign_resolved": sign_resolved})
+    return AttackResult(
+        name="scaled_exact_spectrum",
+        estimates={"eigenvalues": eig, "eigenvalues_flipped": -eig, "markov": markov, "A": hk.A, "B": hk.B,
+                   "C": hk.C, "key_R": key_R},
+        diagnostics=diag,
+        preconditions={"rows_paired": True, "positive_widths": True, "span_flag": True, **ident.pre},
+    )
