@@ -7,33 +7,15 @@ import dataclasses
 import numpy as np
 import pytest
 import scipy.linalg as sla
+from qp_helpers import qp_with_known_kkt, random_spd
 from scipy.optimize import lsq_linear
 
 from mpc_privacy_cloud.qp import ClarabelQPSolver, QPInputError, QPResult, QPStatus, solve_qp
 
 
-def _random_spd(rng: np.random.Generator, n: int) -> np.ndarray:
-    M = rng.standard_normal((n, n))
-    return M @ M.T + np.eye(n)  # eigenvalues >= 1, cond ~ O(n^2·few): well conditioned
-
-
-def _qp_with_known_kkt(rng: np.random.Generator, nv: int, nc: int, n_active: int):
-    """A QP whose KKT point (x*, y*) is prescribed: q and b are built from it."""
-    H = _random_spd(rng, nv)
-    G = rng.standard_normal((nc, nv))
-    x_star = rng.standard_normal(nv)
-    y_star = np.zeros(nc)
-    y_star[:n_active] = rng.uniform(0.5, 2.0, n_active)          # strictly complementary
-    slack = np.zeros(nc)
-    slack[n_active:] = rng.uniform(0.5, 2.0, nc - n_active)      # inactive rows strictly inside
-    b = G @ x_star + slack
-    q = -H @ x_star - G.T @ y_star
-    return H, G, q, b, x_star, y_star
-
-
 def test_known_kkt_solution_recovered() -> None:
     rng = np.random.default_rng(0)
-    H, G, q, b, x_star, y_star = _qp_with_known_kkt(rng, nv=8, nc=12, n_active=4)
+    H, G, q, b, x_star, y_star = qp_with_known_kkt(rng, nv=8, nc=12, n_active=4)
     res = solve_qp(H, q, G, b)
     assert isinstance(res, QPResult)
     assert res.status is QPStatus.SOLVED and res.ok
@@ -64,7 +46,7 @@ def test_box_constrained_least_squares_matches_scipy() -> None:
 
 def test_empty_constraint_matrix_is_unconstrained_minimum() -> None:
     rng = np.random.default_rng(2)
-    H = _random_spd(rng, 5)
+    H = random_spd(rng, 5)
     q = rng.standard_normal(5)
     solver = ClarabelQPSolver(H, np.zeros((0, 5)))
     res = solver.solve(q, np.zeros(0))
@@ -76,7 +58,7 @@ def test_empty_constraint_matrix_is_unconstrained_minimum() -> None:
 
 def test_in_place_update_equals_fresh_solve() -> None:
     rng = np.random.default_rng(3)
-    H, G, _, _, _, _ = _qp_with_known_kkt(rng, nv=10, nc=16, n_active=3)
+    H, G, _, _, _, _ = qp_with_known_kkt(rng, nv=10, nc=16, n_active=3)
     solver = ClarabelQPSolver(H, G)
     for _ in range(5):
         q = rng.standard_normal(10)
@@ -103,7 +85,7 @@ def test_dual_infeasible_unbounded() -> None:
 
 def test_iteration_limit_reported() -> None:
     rng = np.random.default_rng(4)
-    H, G, q, b, _, _ = _qp_with_known_kkt(rng, nv=8, nc=12, n_active=4)
+    H, G, q, b, _, _ = qp_with_known_kkt(rng, nv=8, nc=12, n_active=4)
     res = solve_qp(H, q, G, b, max_iter=1)
     assert res.status is QPStatus.MAX_ITERATIONS and not res.ok
 
@@ -148,7 +130,7 @@ def test_result_is_frozen() -> None:
 
 def test_equality_constraints_match_kkt_solve() -> None:
     rng = np.random.default_rng(5)
-    H = _random_spd(rng, 6)
+    H = random_spd(rng, 6)
     E = rng.standard_normal((2, 6))
     q, e = rng.standard_normal(6), rng.standard_normal(2)
     # Equality-constrained QP: the KKT system [[H, Eᵀ], [E, 0]] [x; λ] = [−q; e] solves it.
@@ -167,7 +149,7 @@ def test_equality_constraints_match_kkt_solve() -> None:
 
 def test_time_limit_reported() -> None:
     rng = np.random.default_rng(6)
-    H, G, q, b, _, _ = _qp_with_known_kkt(rng, nv=60, nc=120, n_active=10)
+    H, G, q, b, _, _ = qp_with_known_kkt(rng, nv=60, nc=120, n_active=10)
     # 0.1 µs cannot cover even the set-up of one interior-point iteration on a 60-variable QP.
     res = solve_qp(H, q, G, b, time_limit=1e-7)
     assert res.status is QPStatus.MAX_TIME and not res.ok

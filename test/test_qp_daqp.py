@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 from conftest import TEST_DOMAIN_ID
+from qp_helpers import qp_with_known_kkt, random_spd
 
 from mpc_privacy_cloud.qp import (
     QP_BACKENDS,
@@ -25,23 +26,6 @@ from mpc_privacy_plant.models import load_model
 EPS = np.finfo(float).eps
 
 
-def _random_spd(rng: np.random.Generator, n: int) -> np.ndarray:
-    M = rng.standard_normal((n, n))
-    return M @ M.T + np.eye(n)  # eigenvalues >= 1, cond ~ O(n^2·few): well conditioned
-
-
-def _qp_with_known_kkt(rng: np.random.Generator, nv: int, nc: int, n_active: int):
-    """A strictly convex QP whose KKT point (x*, y*) is prescribed: q and b are built from it."""
-    H = _random_spd(rng, nv)
-    G = rng.standard_normal((nc, nv))
-    x_star = rng.standard_normal(nv)
-    y_star = np.zeros(nc)
-    y_star[:n_active] = rng.uniform(0.5, 2.0, n_active)          # strictly complementary
-    slack = np.zeros(nc)
-    slack[n_active:] = rng.uniform(0.5, 2.0, nc - n_active)      # inactive rows strictly inside
-    b = G @ x_star + slack
-    q = -H @ x_star - G.T @ y_star
-    return H, G, q, b, x_star, y_star
 
 
 # -- random strictly convex QPs ---------------------------------------------------------------
@@ -51,7 +35,7 @@ def _qp_with_known_kkt(rng: np.random.Generator, nv: int, nc: int, n_active: int
 def test_random_qp_equals_kkt_point_and_clarabel(seed: int) -> None:
     rng = np.random.default_rng(seed)
     nv, nc = 12, 20
-    H, G, q, b, x_star, y_star = _qp_with_known_kkt(rng, nv, nc, n_active=int(rng.integers(1, 8)))
+    H, G, q, b, x_star, y_star = qp_with_known_kkt(rng, nv, nc, n_active=int(rng.integers(1, 8)))
     res = DaqpQPSolver(H, G).solve(q, b)
     assert res.status is QPStatus.SOLVED and res.ok
     # The active-set answer solves the KKT system of the right active set exactly up to rounding:
@@ -68,7 +52,7 @@ def test_random_qp_equals_kkt_point_and_clarabel(seed: int) -> None:
 
 def test_in_place_updates_warm_start_and_equal_fresh_solves() -> None:
     rng = np.random.default_rng(10)
-    H, G, _, _, _, _ = _qp_with_known_kkt(rng, nv=10, nc=16, n_active=3)
+    H, G, _, _, _, _ = qp_with_known_kkt(rng, nv=10, nc=16, n_active=3)
     solver = DaqpQPSolver(H, G)
     for _ in range(6):
         q = 3.0 * rng.standard_normal(10)
@@ -81,7 +65,7 @@ def test_in_place_updates_warm_start_and_equal_fresh_solves() -> None:
 
 def test_empty_constraint_matrix_is_unconstrained_minimum() -> None:
     rng = np.random.default_rng(2)
-    H = _random_spd(rng, 5)
+    H = random_spd(rng, 5)
     solver = DaqpQPSolver(H, np.zeros((0, 5)))
     for _ in range(2):
         q = rng.standard_normal(5)
@@ -102,9 +86,9 @@ def test_primal_infeasible_then_usable_again() -> None:
 
 def test_limits_are_reported() -> None:
     rng = np.random.default_rng(4)
-    H, G, q, b, _, _ = _qp_with_known_kkt(rng, nv=8, nc=12, n_active=4)
+    H, G, q, b, _, _ = qp_with_known_kkt(rng, nv=8, nc=12, n_active=4)
     assert DaqpQPSolver(H, G, max_iter=1).solve(q, b).status is QPStatus.MAX_ITERATIONS
-    H, G, q, b, _, _ = _qp_with_known_kkt(rng, nv=60, nc=120, n_active=40)
+    H, G, q, b, _, _ = qp_with_known_kkt(rng, nv=60, nc=120, n_active=40)
     # DAQP reads its clock every few dozen working-set changes (observed: 32); this QP needs
     # ≥ 40 of them, and 1 ns cannot cover even the first.
     assert DaqpQPSolver(H, G, time_limit=1e-9).solve(q, b).status is QPStatus.MAX_TIME
