@@ -128,11 +128,11 @@ class ProxyCore:
         restarted cloud."""
         return self.mechanism.handshake() if self.separate else self.mechanism.structure()
 
-    @property
-    def answer_size(self) -> int:
-        """Entries of a valid answer: ``Nm`` (dense ζ*) or ``N m̃`` (separate form ũ sequence)."""
+    def answer_size(self, k: int) -> int:
+        """Entries of a valid answer to instance ``k``: ``Nm`` (dense ζ*) or ``N m̃`` (the separate
+        form's ũ sequence, m̃ of the epoch the instance belongs to)."""
         if self.separate:
-            return self.N * self.mechanism.handshake().m
+            return self.N * self.mechanism.handshake_of(k).m
         return int(self.mpc.H.shape[0])
 
     # -- from the cloud -------------------------------------------------------------
@@ -148,13 +148,14 @@ class ProxyCore:
         if not ok or zeta is None:
             return self._reject(k, reason or "cloud reported failure")
         zeta_ = np.asarray(zeta, dtype=np.float64).reshape(-1)
-        if zeta_.size != self.answer_size:
-            return self._reject(k, f"solution has {zeta_.size} entries, expected {self.answer_size}")
-        if not np.isfinite(zeta_).all():
-            return self._reject(k, "solution contains NaN or Inf")
         try:
+            size = self.answer_size(k)
+            if zeta_.size != size:
+                return self._reject(k, f"solution has {zeta_.size} entries, expected {size}")
+            if not np.isfinite(zeta_).all():
+                return self._reject(k, "solution contains NaN or Inf")
             rec = self.mechanism.recover(k, self._separate_solution(k, zeta_, states) if self.separate else zeta_)
-        except (DenseMechanismError, SeparateMechanismError, KeyError) as exc:
+        except (DenseMechanismError, SeparateMechanismError, KeyError, ValueError) as exc:
             return self._reject(k, str(exc))
         z = rec.z
         if not np.isfinite(z).all():
@@ -169,7 +170,7 @@ class ProxyCore:
         return Decision(step=int(k), u=u0, source=SOURCE_MPC, z=z)
 
     def _separate_solution(self, k: int, u_tilde: Array, states: Array | None) -> SeparateSolution | Array:
-        hs = self.mechanism.handshake()
+        hs = self.mechanism.handshake_of(k)
         u = u_tilde.reshape(self.N, hs.m)
         if states is None or np.asarray(states).size != (self.N + 1) * hs.n:
             return u  # mapped back by the recursion along the plain model

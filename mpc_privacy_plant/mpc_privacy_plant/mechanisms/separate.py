@@ -296,6 +296,12 @@ class SeparateMechanism:
         """The current epoch's handshake (transformed model, cost and bound maps)."""
         return self._epochs.current[1]
 
+    def handshake_of(self, instance_index: int) -> SeparateHandshake:
+        """The handshake of the epoch instance ``instance_index`` was issued in
+        (UnknownInstanceError if it never was, or is too old)."""
+        (_, hs), _ = self._epochs.lookup(instance_index)
+        return hs
+
     # -- per step ---------------------------------------------------------------------
     def instance(self, k: int, x_k: Array) -> SeparateInstance:
         """``x̃_k = Tx_k + r₁`` (plus a random component in ``ker Tˡ`` for ``structured_noise``)."""
