@@ -17,10 +17,11 @@ from functools import lru_cache
 
 import numpy as np
 import pytest
+from mechanism_helpers import CertifiedPlain
 from scipy.optimize import nnls
 
 from mpc_privacy_cloud.qp import ClarabelQPSolver, solve_qp
-from mpc_privacy_plant.closed_loop import ControlStep, DenseMPCController, run_closed_loop
+from mpc_privacy_plant.closed_loop import ControlStep, run_closed_loop
 from mpc_privacy_plant.mechanisms import (
     DENSE_VARIANTS,
     DenseMechanism,
@@ -329,20 +330,6 @@ def test_conditioning_diagnostic() -> None:
 
 # --- closed loops ----------------------------------------------------------------------------
 
-class _CertifiedPlain:
-    """Plain dense MPC whose answer is polished (the exact plain closed loop)."""
-
-    def __init__(self, N: int) -> None:
-        self.ctrl = DenseMPCController(MODEL, N)
-        self.pol = KKTPolisher(self.ctrl.dense.H, self.ctrl.dense.G)
-
-    def __call__(self, k: int, x: np.ndarray) -> ControlStep:
-        res = self.ctrl.solve(x)
-        assert res.ok
-        pr = self.pol.polish(res.x, self.ctrl.dense.linear_term(x), self.ctrl.dense.rhs(x))
-        assert pr.refined
-        return ControlStep(u=pr.z[:MODEL.m], status=res.status, solve_time=res.solve_time)
-
 
 class MechanismController:
     """Proxy + cloud in one callable: (k, x_k) → u_k through the mechanism."""
@@ -361,7 +348,7 @@ class MechanismController:
 
 @lru_cache(maxsize=4)
 def plain_loop(N: int):
-    return run_closed_loop(MODEL, N, 500, controller=_CertifiedPlain(N))
+    return run_closed_loop(MODEL, N, 500, controller=CertifiedPlain(MODEL, N))
 
 
 @pytest.mark.parametrize("N", [5, 20, pytest.param(50, marks=pytest.mark.slow)])

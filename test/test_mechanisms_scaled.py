@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from mechanism_helpers import CertifiedPlain
 
 from mpc_privacy_cloud.qp import ClarabelQPSolver, solve_qp
-from mpc_privacy_plant.closed_loop import ControlStep, DenseMPCController, run_closed_loop
+from mpc_privacy_plant.closed_loop import ControlStep, run_closed_loop
 from mpc_privacy_plant.mechanisms import KKTPolisher, cloud_qp_data, make_mechanism, relative_error
 from mpc_privacy_plant.models import load_model
 
@@ -92,23 +93,11 @@ def test_scaled_key_repr_hides_row_scale() -> None:
     assert other.row_scale is None and "row_scale" not in repr(other)
 
 
-class _Plain:
-    def __init__(self, N: int) -> None:
-        self.ctrl = DenseMPCController(MODEL, N)
-        self.pol = KKTPolisher(self.ctrl.dense.H, self.ctrl.dense.G)
-
-    def __call__(self, k: int, x: np.ndarray) -> ControlStep:
-        res = self.ctrl.solve(x)
-        assert res.ok
-        pr = self.pol.polish(res.x, self.ctrl.dense.linear_term(x), self.ctrl.dense.rhs(x))
-        assert pr.refined
-        return ControlStep(u=pr.z[:MODEL.m], status=res.status, solve_time=res.solve_time)
-
 
 @pytest.mark.parametrize("name", ["affine_permuted_scaled", "affine_permuted_scaled_rekeyed"])
 def test_closed_loop_100_steps_equals_plain(name: str) -> None:
     N, steps = 20, 100
-    ref = run_closed_loop(MODEL, N, steps, controller=_Plain(N))
+    ref = run_closed_loop(MODEL, N, steps, controller=CertifiedPlain(MODEL, N))
     mech = make_mechanism(name, MODEL, N, distribution="paper", seed=31)
     cloud = _Cloud()
     fallbacks = 0
