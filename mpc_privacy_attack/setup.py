@@ -23,5 +23,5 @@ setup(
     maintainer_email="dev@mpc-privacy.invalid",
     description="The eavesdropper that learns A, B and eigenvalues from what the cloud sees; rosbag2 recording with rosbags; offline analysis and the paper's figures.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ["eavesdropper = mpc_privacy_attack.executables:eavesdropper", "recorder = mpc_privacy_attack.executables:recorder", "mpc-privacy = mpc_privacy_attack.cli:main"]},
+    entry_points={"console_scripts": ["eavesdropper = mpc_privacy_attack.executables:eavesdropper", "recorder = mpc_privacy_attack.executables:recorder", "mpc-privacy = mpc_privacy_attack.system.cli:main"]},
 )

@@ -10,7 +10,7 @@ import os
 
 import pytest
 
-from mpc_privacy_cloud.domains import claim_domain, held_domains, pick_free_domain, resolve_domain_id
+from mpc_privacy_cloud.ros.domains import claim_domain, held_domains, pick_free_domain, resolve_domain_id
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
@@ -19,7 +19,7 @@ def _test_domain() -> int:
     """The domain of this pytest process: ``MPC_PRIVACY_TEST_DOMAIN``, else ``ROS_DOMAIN_ID``, else a free one.
 
     A free domain is one no DDS participant of this host uses, claimed (``flock``) for the whole
-    pytest process (:mod:`mpc_privacy_cloud.domains`), so two test runs on one host at the same
+    pytest process (:mod:`mpc_privacy_cloud.ros.domains`), so two test runs on one host at the same
     time never share a domain and never see each other's messages.
     """
     pinned = (os.environ.get("MPC_PRIVACY_TEST_DOMAIN") or "").strip()

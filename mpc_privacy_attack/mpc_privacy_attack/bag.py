@@ -19,8 +19,8 @@ from struct import error as struct_error
 from typing import Any
 
 from mpc_privacy_attack.cloud_view import handshake_view, instance_view, solution_view, structure_view
-from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.msg_convert import MessageError, vector_from_msg
+from mpc_privacy_cloud.ros import topics
+from mpc_privacy_cloud.ros.msg_convert import MessageError, vector_from_msg
 
 __all__ = ["BagError", "Recovery", "SessionBagWriter", "SessionData", "read_session", "recover_bag",
            "session_typestore"]

@@ -1,6 +1,6 @@
 """What the cloud sees, as plain dicts of arrays, from either an rclpy message or a message
 decoded by rosbags (both have the same field names). Used by the live eavesdropper and by the
-offline analysis, so both feed :class:`~mpc_privacy_attack.live.EavesdropperCore` identically.
+offline analysis, so both feed :class:`~mpc_privacy_attack.eavesdropper_core.EavesdropperCore` identically.
 
 Every view carries ``key_id``, the key's random identifier (0 when none: messages recorded before
 the field existed decode without it).
@@ -23,7 +23,7 @@ def _key_id(msg: Any) -> int:
 
 
 def _mat(msg: Any, field: str) -> np.ndarray:
-    from mpc_privacy_cloud.msg_convert import matrix_from_msg
+    from mpc_privacy_cloud.ros.msg_convert import matrix_from_msg
 
     return matrix_from_msg(msg, field, allow_empty=True)
 
@@ -50,7 +50,7 @@ def solution_view(msg: Any) -> dict[str, Any]:
 
 def handshake_view(msg: Any) -> dict[str, Any]:
     """``SeparateHandshake`` → {epoch, key_id, mechanism, horizon, handshake (separate_mpc.SeparateHandshake)}."""
-    from mpc_privacy_cloud.msg_convert import handshake_from_msg
+    from mpc_privacy_cloud.ros.msg_convert import handshake_from_msg
 
     hs, horizon = handshake_from_msg(msg)
     return {"epoch": hs.epoch, "key_id": _key_id(msg), "mechanism": hs.mechanism, "horizon": horizon,

@@ -2,7 +2,7 @@
 
 Subscribes ``/cloud/qp_structure`` (transient_local, so joining late loses nothing of the current
 epoch), ``/cloud/qp_instance`` and ``/cloud/qp_solution``; runs the strongest attack the observed
-mechanism admits, incrementally (:class:`~mpc_privacy_attack.live.EavesdropperCore`), and
+mechanism admits, incrementally (:class:`~mpc_privacy_attack.eavesdropper_core.EavesdropperCore`), and
 publishes ``/attack/estimate`` per update. Errors against ground truth are filled only when a
 ground-truth model file is given (parameter ``ground_truth_model_file``).
 
@@ -20,12 +20,12 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile
 
 from mpc_privacy_attack.cloud_view import handshake_view, instance_view, solution_view, structure_view
+from mpc_privacy_attack.eavesdropper_core import EavesdropperCore, Estimate, Refusal, evaluate
 from mpc_privacy_attack.eigen_format import format_eigenvalues
-from mpc_privacy_attack.live import EavesdropperCore, Estimate, Refusal, evaluate
-from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.msg_convert import MessageError, matrix_to_msg
-from mpc_privacy_cloud.ros_main import guarded, run_node
-from mpc_privacy_cloud.ros_params import DYNAMIC, ParameterSet, non_negative
+from mpc_privacy_cloud.ros import topics
+from mpc_privacy_cloud.ros.main import guarded, run_node
+from mpc_privacy_cloud.ros.msg_convert import MessageError, matrix_to_msg
+from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, non_negative
 
 
 def observer_qos(topic: str) -> QoSProfile:

@@ -7,7 +7,7 @@ SIGTERM, through :meth:`close`).
 
 No message of a matched topic is lost while the recorder runs (issue 12):
 
-* the subscriptions keep every sample (:func:`~mpc_privacy_cloud.topics.recorder_qos`, KEEP_ALL):
+* the subscriptions keep every sample (:func:`~mpc_privacy_cloud.ros.topics.recorder_qos`, KEEP_ALL):
   with the stream profile's keep-last-100 the DDS reader cache replaced the oldest samples
   whenever the executor fell more than 100 messages behind, which is where the missing
   ``/plant/state`` messages went (a 2,000-message burst left 364–553 in the bag);
@@ -22,7 +22,7 @@ Limits: ``max_bag_size`` (bytes of message records, see :data:`MCAP_RECORD_OVERH
 closes the bag cleanly, logs it once, stops recording and the process exits (code 0). An
 existing ``bag_path`` is never overwritten: one ERROR line naming it, exit code 2.
 
-Start-up: once every subscription on :data:`~mpc_privacy_cloud.topics.START_TOPICS` has
+Start-up: once every subscription on :data:`~mpc_privacy_cloud.ros.topics.START_TOPICS` has
 matched a publisher (and every publisher the graph knows), the recorder publishes ``True`` on
 ``/recorder/ready`` (latched); a plant started with ``wait_for_recorder`` waits for it.
 """
@@ -41,9 +41,9 @@ from typing import Any
 from rclpy.node import Node
 
 from mpc_privacy_attack.bag import BagError, SessionBagWriter
-from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.ros_main import guarded, run_node
-from mpc_privacy_cloud.ros_params import ParameterError, ParameterSet, absent_path, non_negative
+from mpc_privacy_cloud.ros import topics
+from mpc_privacy_cloud.ros.main import guarded, run_node
+from mpc_privacy_cloud.ros.params import ParameterError, ParameterSet, absent_path, non_negative
 
 #: Bytes an MCAP file spends on one message besides its payload: the message record's opcode,
 #: length, channel id, sequence, log and publish times (1 + 8 + 2 + 4 + 8 + 8 = 31) and its

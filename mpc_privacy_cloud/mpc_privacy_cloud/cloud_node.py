@@ -15,17 +15,17 @@ from typing import Any
 import numpy as np
 from rclpy.node import Node
 
-from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.msg_convert import (
+from mpc_privacy_cloud.qp import QP_BACKENDS, QPStatus
+from mpc_privacy_cloud.ros import topics
+from mpc_privacy_cloud.ros.main import guarded, run_node
+from mpc_privacy_cloud.ros.msg_convert import (
     MessageError,
     answer_to_msg,
     handshake_from_msg,
     instance_from_msg,
     structure_from_msg,
 )
-from mpc_privacy_cloud.qp import QP_BACKENDS, QPStatus
-from mpc_privacy_cloud.ros_main import guarded, run_node
-from mpc_privacy_cloud.ros_params import DYNAMIC, ParameterSet, fraction, non_negative, one_of, positive
+from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, fraction, non_negative, one_of, positive
 from mpc_privacy_cloud.service import KEEP_KEYS, CloudAnswer, CloudService, StructureError
 
 __all__ = ["CloudNode", "answer_to_msg", "main"]  # answer_to_msg lives in msg_convert (kept importable here)

@@ -19,7 +19,7 @@ iterative refinement) and comes back with its multipliers ``duals`` (of ``G̃ζ 
 ``certified`` (the pair satisfies the KKT conditions of the transformed QP to
 :data:`~mpc_privacy_cloud.qp.refine.DEFAULT_TOL`) and the absolute residuals of the returned pair.
 The separate form's own MPC is refined the same way when its Hessian is positive definite
-(:class:`~mpc_privacy_cloud.separate_mpc.SeparateCloudMPC`). The proxy does not trust the flag: it
+(:class:`~mpc_privacy_cloud.mpc.separate.SeparateCloudMPC`). The proxy does not trust the flag: it
 maps the pair back and checks the certificate itself.
 """
 
@@ -37,7 +37,7 @@ from mpc_privacy_cloud.qp import QP_BACKENDS, QPInputError, QPSolver, QPStatus, 
 from mpc_privacy_cloud.qp.refine import CloudRefineError, CloudRefiner
 
 if TYPE_CHECKING:
-    from mpc_privacy_cloud.separate_mpc import SeparateCloudMPC, SeparateHandshake
+    from mpc_privacy_cloud.mpc.separate import SeparateCloudMPC, SeparateHandshake
 
 Array = NDArray[np.float64]
 
@@ -153,7 +153,7 @@ class CloudService:
         its active set and 100–1000× faster on the transformed dense QPs, but it needs H ≻ 0).
         A structure DAQP refuses (a singular H) falls back to Clarabel for that epoch
         (:attr:`active_backend`, :attr:`fallback_reason`); the separate form always uses Clarabel
-        (:class:`~mpc_privacy_cloud.separate_mpc.SeparateCloudMPC`).
+        (:class:`~mpc_privacy_cloud.mpc.separate.SeparateCloudMPC`).
     keep_keys:
         How many keys' structures are kept (:data:`KEEP_KEYS`; least recently used out first).
     refine:
@@ -281,7 +281,7 @@ class CloudService:
 
         Raises StructureError when the handshake cannot be turned into a convex dense QP.
         """
-        from mpc_privacy_cloud.separate_mpc import SeparateCloudMPC, SeparateMPCError
+        from mpc_privacy_cloud.mpc.separate import SeparateCloudMPC, SeparateMPCError
 
         try:
             cloud_mpc = SeparateCloudMPC(handshake, horizon, eps=self._eps, refine=self.refine)
@@ -364,7 +364,7 @@ class CloudService:
         return self._solve_separate(held, instance, x_tilde)
 
     def _solve_separate(self, held: _Held, instance: int, x_tilde: Array) -> CloudAnswer:
-        from mpc_privacy_cloud.separate_mpc import SeparateInstance, SeparateMPCError
+        from mpc_privacy_cloud.mpc.separate import SeparateInstance, SeparateMPCError
 
         key_id, key_epoch = held.key_id, held.key_epoch
         if held.separate is None:

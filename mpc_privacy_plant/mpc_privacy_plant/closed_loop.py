@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mpc_privacy_cloud.dense_mpc import DenseMPC
+from mpc_privacy_cloud.mpc.dense import DenseMPC
 from mpc_privacy_cloud.qp import ClarabelQPSolver, QPResult, QPStatus
 from mpc_privacy_plant.models import PlantModel, Scenario
 

@@ -1,12 +1,12 @@
 """Console entry points of the package's executables (``ros2 run mpc_privacy_plant <name>``).
 
 Each handles stop signals before it imports its node module and rclpy
-(:func:`mpc_privacy_cloud.ros_main.run_executable`).
+(:func:`mpc_privacy_cloud.ros.main.run_executable`).
 """
 
 from __future__ import annotations
 
-from mpc_privacy_cloud.ros_main import run_executable
+from mpc_privacy_cloud.ros.main import run_executable
 
 
 def plant() -> int:

@@ -41,8 +41,8 @@ import scipy.linalg as sla
 import yaml
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.dense_mpc import DenseMPC, build_dense_mpc
-from mpc_privacy_cloud.lti import is_controllable, is_observable
+from mpc_privacy_cloud.mpc.dense import DenseMPC, build_dense_mpc
+from mpc_privacy_cloud.mpc.lti import is_controllable, is_observable
 
 __all__ = [
     "DEFAULT_MODEL_FILE",

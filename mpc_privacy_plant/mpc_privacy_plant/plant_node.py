@@ -15,7 +15,7 @@ matched every subscriber the graph knows (at least the proxy, and a recorder wit
 ``/proxy/ready`` that a cloud has matched it, a recorder (``wait_for_recorder``) reports on
 ``/recorder/ready`` that it has matched every session publisher, and all of this has held for
 ``start_settle`` seconds (DDS matches the two ends of a topic independently; the settle covers
-the ends no node can observe, see :mod:`mpc_privacy_cloud.topics`). After ``start_timeout``
+the ends no node can observe, see :mod:`mpc_privacy_cloud.ros.topics`). After ``start_timeout``
 seconds the plant starts anyway and says once, in a WARN line, what it did not get. The plant
 exits after ``steps`` steps (``ros2 run``, ``ros2 launch``), 0 = run until shut down.
 """
@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 from rclpy.node import Node
 
-from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.ros_main import guarded, run_node
-from mpc_privacy_cloud.ros_params import DYNAMIC, ParameterSet, non_negative, one_of, positive
+from mpc_privacy_cloud.ros import topics
+from mpc_privacy_cloud.ros.main import guarded, run_node
+from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, non_negative, one_of, positive
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.plant_sim import PlantSimulator
 

@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc_privacy_cloud.mpc.separate import SeparateHandshake, SeparateInstance, SeparateSolution
 from mpc_privacy_cloud.qp import QPStatus
-from mpc_privacy_cloud.separate_mpc import SeparateHandshake, SeparateInstance, SeparateSolution
 from mpc_privacy_plant.mechanisms import (
     MECHANISMS,
     SEPARATE_VARIANTS,

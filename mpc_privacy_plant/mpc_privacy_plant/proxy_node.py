@@ -24,17 +24,17 @@ from typing import Any
 
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 
-from mpc_privacy_cloud import topics
-from mpc_privacy_cloud.msg_convert import (
+from mpc_privacy_cloud.mpc.separate import SeparateHandshake
+from mpc_privacy_cloud.ros import topics
+from mpc_privacy_cloud.ros.main import guarded, run_node
+from mpc_privacy_cloud.ros.msg_convert import (
     MessageError,
     handshake_to_msg,
     instance_to_msg,
     structure_to_msg,
     vector_from_msg,
 )
-from mpc_privacy_cloud.ros_main import guarded, run_node
-from mpc_privacy_cloud.ros_params import CONFIGURABLE, DYNAMIC, ParameterSet, non_negative, one_of, positive
-from mpc_privacy_cloud.separate_mpc import SeparateHandshake
+from mpc_privacy_cloud.ros.params import CONFIGURABLE, DYNAMIC, ParameterSet, non_negative, one_of, positive
 from mpc_privacy_msgs.msg import QPSolution as _Solution
 from mpc_privacy_plant.mechanisms import MECHANISMS
 from mpc_privacy_plant.mechanisms.dense import QPStructure
@@ -276,7 +276,7 @@ class ProxyNode(LifecycleNode):
     def _update_ready(self) -> None:
         """Publish on ``/proxy/ready`` (latched) whether a cloud has matched, when that changes.
 
-        Until the first ``True``: :func:`mpc_privacy_cloud.topics.cloud_matched` (a node that
+        Until the first ``True``: :func:`mpc_privacy_cloud.ros.topics.cloud_matched` (a node that
         answers, and every known peer of the solution subscription, instance and structure
         publishers matched by DDS: an instance published then reaches the cloud). Afterwards only
         whether a cloud is there at all, so that a late eavesdropper or recorder, briefly known to

@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.dense_mpc import prediction_matrices
+from mpc_privacy_cloud.mpc.dense import prediction_matrices
 
 from ._linalg import as_matrix, sym
 from .result import AttackRefused, AttackResult, gap_rank

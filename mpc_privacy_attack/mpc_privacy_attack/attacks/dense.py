@@ -1,6 +1,6 @@
 """Attacks on the dense form eq:LQ_merged (Section 4): Lemma 1, Theorems 2–5.
 
-Conventions (the project's, see ``mpc_privacy_cloud.dense_mpc``): ``H = 2(𝓡 + 𝒮ᵀ𝒬𝒮)`` and
+Conventions (the project's, see ``mpc_privacy_cloud.mpc.dense``): ``H = 2(𝓡 + 𝒮ᵀ𝒬𝒮)`` and
 ``F = 2𝒯ᵀ𝒬𝒮`` are the *full* matrices (the appendix "Dense MPC matrices" lists the blocks
 of ``H/2`` and ``F/2``); ``F`` has shape ``(n, Nm)``; ``q = Fᵀx₀`` is what "x₀ᵀF" means on the
 wire; blocks are ``F_{1,j} = F[:, (j−1)m : jm]`` and ``H_{i,j}`` likewise (1-based, as in
@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.dense_mpc import markov_blocks
+from mpc_privacy_cloud.mpc.dense import markov_blocks
 
 from ._linalg import as_matrix, full_rank_solve, rel_residual, sym
 from .ho_kalman import ho_kalman

@@ -6,8 +6,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-from mpc_privacy_cloud.dense_mpc import markov_blocks
-from mpc_privacy_cloud.lti import transmission_zeros
+from mpc_privacy_cloud.mpc.dense import markov_blocks
+from mpc_privacy_cloud.mpc.lti import transmission_zeros
 
 Array = NDArray[np.float64]
 
@@ -68,7 +68,7 @@ def zero_error(true_zeros: object, est_zeros: object) -> float:
 
 
 def transmission_zeros_of(A: ArrayLike, B: ArrayLike, C: ArrayLike) -> NDArray:
-    """Transmission zeros of an estimate (Figure 3); wraps ``mpc_privacy_cloud.lti.transmission_zeros``."""
+    """Transmission zeros of an estimate (Figure 3); wraps ``mpc_privacy_cloud.mpc.lti.transmission_zeros``."""
     return transmission_zeros(A, B, C)
 
 

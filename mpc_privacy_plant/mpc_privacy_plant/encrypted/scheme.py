@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.dense_mpc import DenseMPC
+from mpc_privacy_cloud.mpc.dense import DenseMPC
 
 __all__ = [
     "DEFAULT_FRAC_BITS",

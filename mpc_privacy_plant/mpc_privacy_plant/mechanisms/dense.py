@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.dense_mpc import DenseMPC
+from mpc_privacy_cloud.mpc.dense import DenseMPC
 from mpc_privacy_plant.mechanisms.epochs import EpochBook, KeyIdentity, UnknownInstanceError
 from mpc_privacy_plant.mechanisms.keys import (
     DenseKey,

@@ -26,13 +26,13 @@ expects a block-diagonal M). ``F`` is also shrunk until the spectral radius of
 ``A − BGˡF`` is at most ``max(1, ρ(A))·rho_margin``, so the cloud's condensed problem stays
 well-posed over long horizons.
 
-The cloud-visible objects are :class:`~mpc_privacy_cloud.separate_mpc.SeparateHandshake` and
-:class:`~mpc_privacy_cloud.separate_mpc.SeparateInstance`; the proxy maps the cloud's ``ũ``
+The cloud-visible objects are :class:`~mpc_privacy_cloud.mpc.separate.SeparateHandshake` and
+:class:`~mpc_privacy_cloud.mpc.separate.SeparateInstance`; the proxy maps the cloud's ``ũ``
 sequence back by eq:T_input along the plain model and polishes on the plain dense problem.
 
 Certificates (issue 15, :meth:`SeparateMechanism.certify`). The proxy built the handshake, so it
 knows the cloud's own dense QP in transformed coordinates (the same
-:class:`~mpc_privacy_cloud.separate_mpc.SeparateCloudMPC`, built once per epoch from the
+:class:`~mpc_privacy_cloud.mpc.separate.SeparateCloudMPC`, built once per epoch from the
 handshake: ``min ½vᵀH_cv + f_c(x̃_a)ᵀv s.t. G_cv ≤ e_c(x̃_a)``, ``x̃_a = [x̃_k; 1]``). It certifies
 the cloud's ``(v, duals)`` on that QP (with ``v = ũ + K Z(x̃)``; ``v = ũ`` without monomials),
 recomputes the predicted states from ``v`` itself (one product with ``𝒯, 𝒮``) and maps back by
@@ -52,9 +52,9 @@ from itertools import product
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.dense_mpc import DenseMPC
-from mpc_privacy_cloud.lti import is_observable
-from mpc_privacy_cloud.separate_mpc import (
+from mpc_privacy_cloud.mpc.dense import DenseMPC
+from mpc_privacy_cloud.mpc.lti import is_observable
+from mpc_privacy_cloud.mpc.separate import (
     SeparateCloudMPC,
     SeparateHandshake,
     SeparateInstance,

@@ -1,0 +1,1 @@
+"""The studies: bench, rekey study, figures and plots, offline analysis."""
