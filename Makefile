@@ -27,7 +27,9 @@ PKG_SOURCES := $(shell find mpc_privacy_msgs mpc_privacy_cloud mpc_privacy_plant
 
 setup: $(STAMP_BUILD)
 
-$(STAMP_DEPS): requirements/ros-jazzy.txt requirements/python.txt requirements/encrypted.txt .ci/venv_hooks.sh
+$(STAMP_DEPS): requirements/ros-jazzy.txt requirements/python.txt requirements/encrypted.txt .ci/venv_hooks.sh \
+		.ci/system_packages.sh
+	bash .ci/system_packages.sh
 	@echo "==> creating $(VENV) and installing pinned ROS 2 Jazzy wheels and Python dependencies"
 	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install --quiet --disable-pip-version-check pip==25.3
@@ -48,7 +50,7 @@ $(STAMP_BUILD): $(STAMP_DEPS) $(PKG_SOURCES)
 test: setup
 	$(VENV)/bin/ruff check .
 	source $(VENV)/bin/activate && mypy
-	source $(VENV)/bin/activate && python -m pytest
+	source $(VENV)/bin/activate && python -m pytest -n auto
 
 lint: setup
 	$(VENV)/bin/ruff check .
@@ -60,12 +62,15 @@ demo: setup
 bench: setup
 	$(VPY) -m pip install --quiet --disable-pip-version-check -r requirements/bench.txt
 	$(VENV)/bin/mpc-privacy bench --out runs/bench.json
+	$(VPY) -m mpc_privacy_attack.studies.render bench runs/bench.json doc/results/bench.md
 
 rekey-study: setup
 	$(VENV)/bin/mpc-privacy rekey-study --out runs/rekey_study.json
+	$(VPY) -m mpc_privacy_attack.studies.render rekey-study runs/rekey_study.json doc/results/rekey-study.md
 
 figures: setup
 	$(VENV)/bin/mpc-privacy figures --out runs/figures
+	$(VPY) -m mpc_privacy_attack.studies.render figures runs/figures/figures.json doc/results/figures.md
 
 clean:
 	rm -rf $(BUILD) runs $(STAMP_BUILD)

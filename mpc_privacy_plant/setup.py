@@ -23,5 +23,5 @@ setup(
     maintainer_email="dev@mpc-privacy.invalid",
     description="The plant (quadruple tank or any LTI model file) and the key-holding privacy proxy.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ["plant = mpc_privacy_plant.executables:plant", "proxy = mpc_privacy_plant.executables:proxy"]},
+    entry_points={"console_scripts": ["plant = mpc_privacy_plant.executables:plant", "proxy = mpc_privacy_plant.executables:proxy", "relay = mpc_privacy_plant.executables:relay"]},
 )

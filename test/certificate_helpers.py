@@ -14,10 +14,11 @@ from functools import lru_cache
 
 import numpy as np
 
+from mpc_privacy_cloud.protocol import QPStructure, cloud_qp_data
 from mpc_privacy_cloud.qp import make_qp_solver
 from mpc_privacy_cloud.qp.refine import CloudRefiner
 from mpc_privacy_plant.certificate_study import reference_solution, study_states
-from mpc_privacy_plant.mechanisms import DenseKey, DenseMechanism, QPStructure, cloud_qp_data
+from mpc_privacy_plant.mechanisms import DenseKey, DenseMechanism
 from mpc_privacy_plant.models import load_model
 
 MODEL = load_model()

@@ -15,17 +15,30 @@ from mpc_privacy_cloud.ros.domains import claim_domain, held_domains, pick_free_
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 
+_INHERITED_MARK = "MPC_PRIVACY_TEST_CONTROLLER_DOMAIN"
+
+
 def _test_domain() -> int:
     """The domain of this pytest process: ``MPC_PRIVACY_TEST_DOMAIN``, else ``ROS_DOMAIN_ID``, else a free one.
 
     A free domain is one no DDS participant of this host uses, claimed (``flock``) for the whole
     pytest process (:mod:`mpc_privacy_cloud.ros.domains`), so two test runs on one host at the same
     time never share a domain and never see each other's messages.
+
+    Under pytest-xdist (``make test`` runs ``-n 2``) every worker is a process of its own and takes
+    a free domain of its own: the domain its controller exported (marked by
+    ``MPC_PRIVACY_TEST_CONTROLLER_DOMAIN``) and a pinned ``MPC_PRIVACY_TEST_DOMAIN`` are one domain
+    for one process, so a worker never reuses them (two workers on one domain would receive each
+    other's plant states and solutions).
     """
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    inherited = os.environ.get(_INHERITED_MARK)
+    if worker and inherited is not None and os.environ.get("ROS_DOMAIN_ID") == inherited:
+        return pick_free_domain()
     pinned = (os.environ.get("MPC_PRIVACY_TEST_DOMAIN") or "").strip()
-    if pinned:
+    if pinned and not worker:
         return resolve_domain_id(int(pinned))
-    if (os.environ.get("ROS_DOMAIN_ID") or "").strip():
+    if (os.environ.get("ROS_DOMAIN_ID") or "").strip() and not worker:
         return resolve_domain_id(None)
     return pick_free_domain()
 
@@ -33,6 +46,7 @@ def _test_domain() -> int:
 TEST_DOMAIN_ID = _test_domain()
 if TEST_DOMAIN_ID not in held_domains():
     claim_domain(TEST_DOMAIN_ID)  # a pinned domain too: best effort, so that no picker of this host takes it
+os.environ[_INHERITED_MARK] = str(TEST_DOMAIN_ID)
 os.environ["ROS_DOMAIN_ID"] = str(TEST_DOMAIN_ID)
 
 

@@ -7,27 +7,56 @@ what the plant did (states, inputs), using only the definitions embedded in the 
 matrix whose rows × cols disagrees with its data, a foreign type on a session topic) is left out
 and counted by topic and reason (:attr:`SessionData.skipped`); a missing bag, or one that cannot
 be read at all (truncated or corrupt file), raises :class:`BagError` naming the problem.
+
+A two-domain session (issue 14) records into a *session bag directory* holding two bags,
+``plant/`` (the plant-side recorder: states and inputs, the ground truth) and ``cloud/`` (the
+cloud-side recorder: exactly what the cloud saw). Every reader here takes such a directory, one
+bag, or a list of bags (:func:`bag_parts`), and merges them in time order.
 No rclpy import.
 """
 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from struct import error as struct_error
 from typing import Any
 
-from mpc_privacy_attack.cloud_view import handshake_view, instance_view, solution_view, structure_view
+from mpc_privacy_attack.errors import BagError  # defined with the project's other errors
+from mpc_privacy_cloud.protocol import CloudAnswer, CloudView, QPInstance, QPStructure, SeparateHandshake
 from mpc_privacy_cloud.ros import topics
-from mpc_privacy_cloud.ros.msg_convert import MessageError, vector_from_msg
+from mpc_privacy_cloud.ros.msg_convert import (
+    MessageError,
+    answer_from_msg,
+    handshake_from_msg,
+    instance_from_msg,
+    structure_from_msg,
+    vector_from_msg,
+)
 
-__all__ = ["BagError", "Recovery", "SessionBagWriter", "SessionData", "read_session", "recover_bag",
-           "session_typestore"]
+__all__ = ["SIDE_BAGS", "BagError", "Recovery", "SessionBagWriter", "SessionData", "bag_parts", "read_session",
+           "recover_bag", "session_typestore"]
+
+#: The bags of a two-domain session's bag directory, by side (issue 14).
+SIDE_BAGS = ("plant", "cloud")
 
 
-class BagError(RuntimeError):
-    """A bag cannot be written or read; the text says which bag and why."""
+def _is_bag(path: Path) -> bool:
+    return path.is_dir() and ((path / "metadata.yaml").exists() or any(path.glob("*.mcap")))
+
+
+def bag_parts(path: Path | str | Sequence[Path | str]) -> list[Path]:
+    """The bags behind ``path``: a bag itself, the ``plant/`` and ``cloud/`` bags of a session bag
+    directory (those that exist), or every such part of a list of paths, in that order."""
+    if not isinstance(path, str | Path):
+        return [part for p in path for part in bag_parts(p)]
+    path = Path(path)
+    if _is_bag(path):
+        return [path]
+    sides = [path / side for side in SIDE_BAGS if _is_bag(path / side)]
+    return sides or [path]
 
 
 def _msg_dir() -> Path:
@@ -108,16 +137,17 @@ class SessionBagWriter:
 
 @dataclass
 class SessionData:
-    """What a recorded session holds, as arrays (per topic in arrival order)."""
+    """What a recorded session holds (per topic in arrival order): what the cloud saw and answered as
+    the protocol's dataclasses (:mod:`mpc_privacy_cloud.protocol`), the plant side as arrays."""
 
     counts: dict[str, int] = field(default_factory=dict)
-    structures: list[dict[str, Any]] = field(default_factory=list)  # epoch, mechanism, horizon, H, G, F, O, W
-    instances: list[dict[str, Any]] = field(default_factory=list)  # instance, epoch, f, e, x0
-    solutions: list[dict[str, Any]] = field(default_factory=list)  # instance, epoch, zeta, status, solve_time
+    structures: list[QPStructure] = field(default_factory=list)
+    instances: list[QPInstance] = field(default_factory=list)  # separate form: x̃_k in x0
+    solutions: list[CloudAnswer] = field(default_factory=list)
     states: list[dict[str, Any]] = field(default_factory=list)  # step, x, y
     inputs: list[dict[str, Any]] = field(default_factory=list)  # step, u, source
     estimates: list[dict[str, Any]] = field(default_factory=list)  # attack, instances_used, eig, status
-    handshakes: list[dict[str, Any]] = field(default_factory=list)  # separate-form handshake views
+    handshakes: list[SeparateHandshake] = field(default_factory=list)
     #: (topic, index into that topic's list) in arrival order, to replay the session as it happened
     order: list[tuple[str, int]] = field(default_factory=list)
     #: messages left out, {topic: {reason: count}} (see :func:`read_session`)
@@ -133,10 +163,11 @@ class SessionData:
         """How many messages were left out, over all topics and reasons."""
         return sum(sum(r.values()) for r in self.skipped.values())
 
-    def cloud_stream(self) -> list[tuple[str, dict[str, Any]]]:
-        """What the cloud received and sent, in recorded order: (topic, view) pairs."""
-        lists = {topics.QP_STRUCTURE: self.structures, topics.QP_INSTANCE: self.instances,
-                 topics.QP_SOLUTION: self.solutions, topics.SEPARATE_HANDSHAKE: self.handshakes}
+    def cloud_stream(self) -> list[tuple[str, CloudView]]:
+        """What the cloud received and sent, in recorded order: (topic, protocol object) pairs."""
+        lists: dict[str, Sequence[CloudView]] = {
+            topics.QP_STRUCTURE: self.structures, topics.QP_INSTANCE: self.instances,
+            topics.QP_SOLUTION: self.solutions, topics.SEPARATE_HANDSHAKE: self.handshakes}
         return [(t, lists[t][i]) for t, i in self.order if t in lists]
 
 
@@ -158,10 +189,10 @@ class Recovery:
     last_timestamp_ns: int | None
 
 
-def needs_recovery(path: Path | str) -> bool:
-    """True for a bag directory with an MCAP file but no ``metadata.yaml`` (a killed writer)."""
-    path = Path(path)
-    return path.is_dir() and not (path / "metadata.yaml").exists() and any(path.glob("*.mcap"))
+def needs_recovery(path: Path | str | Sequence[Path | str]) -> bool:
+    """True for a bag directory with an MCAP file but no ``metadata.yaml`` (a killed writer), or a
+    session bag directory / list with such a part (:func:`bag_parts`)."""
+    return any(p.is_dir() and not (p / "metadata.yaml").exists() and any(p.glob("*.mcap")) for p in bag_parts(path))
 
 
 def recover_bag(path: Path | str, out: Path | str) -> Recovery:
@@ -178,6 +209,16 @@ def recover_bag(path: Path | str, out: Path | str) -> Recovery:
     from mcap.stream_reader import StreamReader
 
     path, out = Path(path), Path(out)
+    parts = bag_parts(path)
+    if parts != [path]:  # a session bag directory: each side into out/<side>, the figures added up
+        done = [recover_bag(p, out / p.name) if needs_recovery(p) else _copy_bag(p, out / p.name) for p in parts]
+        messages: Counter[str] = Counter()
+        for r in done:
+            messages.update(r.messages)
+        stamps = [r.last_timestamp_ns for r in done if r.last_timestamp_ns is not None]
+        return Recovery(source=path, bag=out, messages=dict(messages), file_bytes=sum(r.file_bytes for r in done),
+                        readable_bytes=sum(r.readable_bytes for r in done), lost_bytes=sum(r.lost_bytes for r in done),
+                        last_timestamp_ns=max(stamps) if stamps else None)
     files = sorted(path.glob("*.mcap"))
     if not files:
         raise BagError(f"{path}: no MCAP file to recover")
@@ -209,14 +250,31 @@ def recover_bag(path: Path | str, out: Path | str) -> Recovery:
                     lost_bytes=size - readable, last_timestamp_ns=last_t)
 
 
+def _copy_bag(path: Path, out: Path) -> Recovery:
+    """A closed part of a session bag directory, copied as it is (nothing lost) next to recovered ones."""
+    import shutil
+
+    shutil.copytree(path, out)
+    size = sum(f.stat().st_size for f in path.glob("*.mcap"))
+    return Recovery(source=path, bag=out, messages={}, file_bytes=size, readable_bytes=size, lost_bytes=0,
+                    last_timestamp_ns=None)
+
+
+#: One recorded message as read: a protocol object (cloud topics) or a dict of arrays (plant side, estimates).
+Record = CloudView | dict[str, Any]
+
 #: Why a message was left out of the analysis (the prefix of every reason of that kind).
 UNDECODABLE = "undecodable CDR"
 UNEXPECTED_TYPE = "unexpected type"
 NOT_A_SESSION_TOPIC = "not a session topic"
 
 
-def read_session(path: Path | str) -> SessionData:
+def read_session(path: Path | str | Sequence[Path | str]) -> SessionData:
     """Decode a session bag with the definitions embedded in it (``AnyReader``).
+
+    ``path`` is one bag, a two-domain session's bag directory (its ``plant/`` and ``cloud/`` bags),
+    or a list of bags (e.g. the cloud-side bag and the plant-side bag, recorded on two hosts):
+    their messages are merged in recorded-time order (:func:`bag_parts`).
 
     A bag is evidence: every message that can be decoded and is well formed is kept, in arrival
     order; every other one is left out and counted in :attr:`SessionData.skipped` by topic and
@@ -227,16 +285,18 @@ def read_session(path: Path | str) -> SessionData:
     """
     from rosbags.highlevel import AnyReader
 
-    path = Path(path)
-    if not path.exists():
-        raise BagError(f"{path}: no such bag")
-    if needs_recovery(path):
-        raise BagError(f"{path}: the bag was not closed (no metadata.yaml); recover it with recover_bag() "
-                       "(mpc-privacy analyze does so automatically)")
+    parts = bag_parts(path)
+    for part in parts:
+        if not part.exists():
+            raise BagError(f"{part}: no such bag")
+        if needs_recovery(part):
+            raise BagError(f"{part}: the bag was not closed (no metadata.yaml); recover it with recover_bag() "
+                           "(mpc-privacy analyze does so automatically)")
+    named = " + ".join(map(str, parts))  # what the errors name
     data = SessionData()
-    records: list[tuple[str, dict[str, Any]]] = []
+    records: list[tuple[str, Record]] = []
     try:
-        with AnyReader([path]) as reader:
+        with AnyReader(parts) as reader:
             counts: Counter[str] = Counter()
             for conn, _t, raw in reader.messages(connections=reader.connections):
                 counts[conn.topic] += 1
@@ -247,7 +307,7 @@ def read_session(path: Path | str) -> SessionData:
     except BagError:
         raise
     except Exception as exc:  # rosbags raises several unrelated types for damaged files
-        raise BagError(f"{path}: cannot read the bag ({type(exc).__name__}: {exc})") from None
+        raise BagError(f"{named}: cannot read the bag ({type(exc).__name__}: {exc})") from None
     for topic, view in _consistent(data, records):
         lst = getattr(data, _LISTS[topic])
         data.order.append((topic, len(lst)))
@@ -255,8 +315,8 @@ def read_session(path: Path | str) -> SessionData:
     return data
 
 
-def _decode(data: SessionData, reader: Any, topic: str, msgtype: str, raw: bytes) -> dict[str, Any] | None:
-    """The validated view of one recorded message, or ``None`` (then counted in ``data.skipped``)."""
+def _decode(data: SessionData, reader: Any, topic: str, msgtype: str, raw: bytes) -> Record | None:
+    """The validated content of one recorded message, or ``None`` (then counted in ``data.skipped``)."""
     expected = topics.SESSION_TOPICS.get(topic)
     if expected is None:
         data.skip(topic, NOT_A_SESSION_TOPIC)
@@ -276,12 +336,18 @@ def _decode(data: SessionData, reader: Any, topic: str, msgtype: str, raw: bytes
         return None
 
 
-def _view(topic: str, msg: Any) -> dict[str, Any]:
-    """What one decoded message of ``topic`` says, as arrays; raises :class:`MessageError` if malformed.
+def _view(topic: str, msg: Any) -> Record:
+    """What one decoded message of ``topic`` says: a protocol object for the cloud topics
+    (converted by ``msg_convert``, the receivers' own checks), arrays for the plant side.
 
-    The checks are the receivers' (``msg_convert``): finite vectors (a constraint bound may be
-    ±Inf), matrices whose ``rows × cols`` matches their data, a structure whose blocks fit
-    together (H square of ``N·m`` rows, G and F with as many columns, W and O with G's rows).
+    The checks are the receivers': finite vectors (a constraint bound may be ±Inf), matrices whose
+    ``rows × cols`` matches their data, a structure whose blocks fit together (H square of ``N·m``
+    rows, G and F with as many columns, W and O with G's rows), a known answer status.
+
+    Raises
+    ------
+    MessageError
+        The message is malformed.
     """
     if topic == topics.PLANT_STATE:
         x, y = vector_from_msg(msg.x, "x"), vector_from_msg(msg.y, "y")
@@ -294,21 +360,13 @@ def _view(topic: str, msg: Any) -> dict[str, Any]:
             raise MessageError("u: empty")
         return {"step": int(msg.step), "u": u, "source": int(msg.source)}
     if topic == topics.QP_STRUCTURE:
-        view = structure_view(msg)
-        _check_structure(view)
-        return view
+        return structure_from_msg(msg)
     if topic == topics.QP_INSTANCE:
-        view = instance_view(msg)
-        vector_from_msg(view["f"], "f")
-        vector_from_msg(view["e"], "e", allow_inf=True)
-        vector_from_msg(view["x0"], "x0")
-        return view
+        return instance_from_msg(msg)
     if topic == topics.QP_SOLUTION:
-        view = solution_view(msg)
-        vector_from_msg(view["zeta"], "zeta")
-        return view
+        return answer_from_msg(msg)
     if topic == topics.SEPARATE_HANDSHAKE:
-        return handshake_view(msg)
+        return handshake_from_msg(msg)
     if topic == topics.ATTACK_ESTIMATE:
         re, im = vector_from_msg(msg.eig_real, "eig_real"), vector_from_msg(msg.eig_imag, "eig_imag")
         if re.size != im.size:
@@ -318,69 +376,63 @@ def _view(topic: str, msg: Any) -> dict[str, Any]:
     raise MessageError(f"{topic}: {NOT_A_SESSION_TOPIC}")  # pragma: no cover (filtered in _decode)
 
 
-def _check_structure(s: dict[str, Any]) -> None:
-    """Raise :class:`MessageError` unless the blocks of a QPStructure view fit together (eq:comp_trans)."""
-    H, G, F, O, W, N = s["H"], s["G"], s["F"], s["O"], s["W"], s["horizon"]
-    nv = H.shape[0]
-    if nv == 0 or H.shape != (nv, nv):
-        raise MessageError(f"h: H̃ must be square and non-empty, got {H.shape[0]} × {H.shape[1]}")
-    if N < 1 or nv % N:
-        raise MessageError(f"horizon: N = {N} does not divide the {nv} variables")
-    c = G.shape[0]
-    if G.size and G.shape[1] != nv:
-        raise MessageError(f"g: G̃ has {G.shape[1]} columns, H̃ has {nv}")
-    if W.size not in (0, c) or (O.size and O.shape[0] != c) or (F.size and F.shape[1] != nv) \
-            or (F.size and O.size and F.shape[0] != O.shape[1]):
-        raise MessageError(f"f, o, w: F {F.shape}, O {O.shape}, W ({W.size}) do not fit G̃ {G.shape}")
-    vector_from_msg(W, "w")
-
-
 def _mode(sizes: list[tuple[int, ...]]) -> tuple[int, ...] | None:
     """The most frequent entry (the first seen among equals), ``None`` for an empty list."""
     return Counter(sizes).most_common(1)[0][0] if sizes else None
 
 
-def _consistent(data: SessionData, records: list[tuple[str, dict[str, Any]]]) -> list[tuple[str, dict[str, Any]]]:
+def _consistent(data: SessionData, records: list[tuple[str, Record]]) -> list[tuple[str, Record]]:
     """The records whose dimensions agree with the session's, in order; the others are counted as skipped.
 
     A session has one state, output and input dimension: a state or input of another size (a
     foreign publisher) is skipped against the size most messages have. An instance or answer
     must fit a structure (or handshake) of its epoch when the bag holds one: ``f`` with ``N·m``
-    entries, ``e`` with G̃'s rows, ``ζ*`` (solved) with ``N·m`` (separate form: ``N·m̃``) entries.
+    entries (or, not sent, ``x0`` with the rows of a structure's ``F``), ``e`` with G̃'s rows (or,
+    not sent, ``x0`` with the columns of its ``O``), ``ζ*`` (solved) with ``N·m`` (separate form:
+    ``N·m̃``) entries.
     """
-    by_topic: dict[str, list[dict[str, Any]]] = {}
+    by_topic: dict[str, list[Any]] = {}
     for topic, view in records:
         by_topic.setdefault(topic, []).append(view)
     state_size = _mode([(v["x"].size, v["y"].size) for v in by_topic.get(topics.PLANT_STATE, [])])
     input_size = _mode([(v["u"].size,) for v in by_topic.get(topics.PLANT_CONTROL, [])])
-    dense: dict[int, set[tuple[int, int]]] = {}  # epoch -> {(n_vars, n_constraints)}
-    for v in by_topic.get(topics.QP_STRUCTURE, []):
-        dense.setdefault(int(v["epoch"]), set()).add((v["H"].shape[0], v["G"].shape[0]))
+    dense: dict[int, list[QPStructure]] = {}  # epoch -> its structures
+    for st in by_topic.get(topics.QP_STRUCTURE, []):
+        dense.setdefault(st.epoch, []).append(st)
     separate: dict[int, set[tuple[int, int]]] = {}  # epoch -> {(ñ, N·m̃)}
-    for v in by_topic.get(topics.SEPARATE_HANDSHAKE, []):
-        hs = v["handshake"]
-        separate.setdefault(int(v["epoch"]), set()).add((hs.n, int(v["horizon"]) * hs.m))
+    for hs in by_topic.get(topics.SEPARATE_HANDSHAKE, []):
+        separate.setdefault(hs.epoch, set()).add((hs.n, hs.horizon * hs.m))
 
-    def problem(topic: str, v: dict[str, Any]) -> str | None:
+    def size(value: Any) -> int:
+        return 0 if value is None else int(value.size)  # a field not sent has no entries
+
+    def fits(st: QPStructure, inst: QPInstance) -> bool:
+        """The instance carries what the structure needs (eq:comp_trans, or eq:LQ_merged with x0)."""
+        x0 = size(inst.x0)
+        f_ok = size(inst.f) == st.n_variables or (inst.f is None and st.F is not None and x0 == st.F.shape[0])
+        e_ok = size(inst.e) == st.n_constraints or (inst.e is None and st.O is not None and x0 == st.O.shape[1])
+        return f_ok and e_ok
+
+    def problem(topic: str, v: Any) -> str | None:
         if topic == topics.PLANT_STATE and state_size is not None and (v["x"].size, v["y"].size) != state_size:
             return f"x, y: {v['x'].size} and {v['y'].size} entries, the session's states have {state_size[0]} " \
                    f"and {state_size[1]}"
         if topic == topics.PLANT_CONTROL and input_size is not None and (v["u"].size,) != input_size:
             return f"u: {v['u'].size} entries, the session's inputs have {input_size[0]}"
-        epoch = int(v.get("epoch", -1))
-        if topic == topics.QP_INSTANCE:
-            sizes = {(v["f"].size, v["e"].size)}
-            if epoch in dense and not sizes & dense[epoch]:
-                return f"f, e: {v['f'].size} and {v['e'].size} entries, the structure of epoch {epoch} has " \
-                       + " or ".join(f"{nv} and {c}" for nv, c in sorted(dense[epoch]))
-            if epoch in separate and epoch not in dense and v["x0"].size not in {n for n, _ in separate[epoch]}:
-                return f"x0: {v['x0'].size} entries, the handshake of epoch {epoch} has " \
+        if isinstance(v, QPInstance):
+            epoch = v.epoch
+            if epoch in dense and not any(fits(st, v) for st in dense[epoch]):
+                return f"f, e: {size(v.f)} and {size(v.e)} entries, the structure of epoch {epoch} has " \
+                       + " or ".join(f"{nv} and {c}" for nv, c in sorted({(st.n_variables, st.n_constraints)
+                                                                          for st in dense[epoch]}))
+            if epoch in separate and epoch not in dense and size(v.x0) not in {n for n, _ in separate[epoch]}:
+                return f"x0: {size(v.x0)} entries, the handshake of epoch {epoch} has " \
                        + " or ".join(str(n) for n, _ in sorted(separate[epoch]))
-        if topic == topics.QP_SOLUTION and int(v["status"]) in (0, 1):
-            z = v["zeta"].size
-            if epoch in dense and z not in {nv for nv, _ in dense[epoch]}:
+        if isinstance(v, CloudAnswer) and v.ok:
+            epoch, z = v.key_epoch, v.zeta.size
+            if epoch in dense and z not in {st.n_variables for st in dense[epoch]}:
                 return f"zeta: {z} entries, the structure of epoch {epoch} has " \
-                       + " or ".join(str(nv) for nv, _ in sorted(dense[epoch]))
+                       + " or ".join(str(nv) for nv in sorted({st.n_variables for st in dense[epoch]}))
             if epoch in separate and epoch not in dense and z not in {k for _, k in separate[epoch]}:
                 return f"zeta: {z} entries, the handshake of epoch {epoch} has " \
                        + " or ".join(str(k) for _, k in sorted(separate[epoch]))

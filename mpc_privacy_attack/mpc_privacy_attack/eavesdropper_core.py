@@ -2,7 +2,9 @@
 
 :class:`EavesdropperCore` is used by the live ``eavesdropper`` node and by ``mpc-privacy analyze``
 alike, so the offline analysis of a bag reproduces the live estimates exactly (the same messages
-in the same order give the same numbers). It knows the scheme (Kerckhoffs, Standing Assumption):
+in the same order give the same numbers). Its inputs are the protocol's dataclasses
+(:mod:`mpc_privacy_cloud.protocol`: ``QPStructure``, ``QPInstance``, ``SeparateHandshake``,
+``CloudAnswer``), converted from the messages by ``msg_convert``. It knows the scheme (Kerckhoffs, Standing Assumption):
 the mechanism name and horizon come with the structure; m and p follow from the dimensions.
 
 Which attack runs for which mechanism (design.md table; the strongest that applies):
@@ -26,6 +28,14 @@ Traffic is grouped by key identity: the ``key_id`` of the messages when it is no
 two keys that share an epoch number (proxy cleanup → configure restarts the count) are never mixed.
 An attempt that gives no estimate is kept as a :class:`Refusal` (``take_refusals``): the live node
 publishes it with a status, the offline analysis lists it.
+
+An exact-spectrum answer is not the end of its key (issue 16): every later instance of the key is
+checked against it (the rows it read as inputs must keep their bounds, :meth:`EavesdropperCore._check_exact`).
+The first agreement republishes the answer with ``instances_confirmed = 1`` and
+``instance_check_residual`` (≤ 1) among its residuals, next to ``verification_residual`` (the
+a-posteriori check of the attack itself); a contradiction withdraws the answer and runs the
+attack again on more instances (the revised answer carries ``revised_after_contradiction``), or
+records the refusal "contradicted".
 
 No rclpy import.
 """
@@ -53,6 +63,10 @@ from mpc_privacy_attack.attacks import (
 )
 from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_spectrum_attack
 from mpc_privacy_attack.attacks.exact_spectrum_scaled import scaled_exact_spectrum_attack
+from mpc_privacy_attack.attacks.metrics import eig_error, unmatched_count
+from mpc_privacy_attack.attacks.row_pairing import bound_rounding
+from mpc_privacy_cloud.mpc.separate import monomials
+from mpc_privacy_cloud.protocol import CloudAnswer, CloudView, QPInstance, QPStructure, SeparateHandshake
 
 Array = NDArray[np.float64]
 
@@ -79,10 +93,16 @@ RETRY_CONDITIONS = frozenset({"rows_separable"})
 KeyIdentity = tuple[str, int]
 
 
-def key_identity(view: dict[str, Any]) -> KeyIdentity:
-    """The key a view belongs to: its nonzero ``key_id``, else its key epoch (see the module text)."""
-    key_id = int(view.get("key_id", 0) or 0)
-    return ("id", key_id) if key_id else ("epoch", int(view["epoch"]))
+def key_identity(item: CloudView) -> KeyIdentity:
+    """The key a structure, instance, handshake or answer belongs to: its nonzero ``key_id``, else
+    its key epoch (see the module text)."""
+    epoch = item.key_epoch if isinstance(item, CloudAnswer) else item.epoch
+    return ("id", int(item.key_id)) if item.key_id else ("epoch", int(epoch))
+
+
+def _vector(value: Array | None) -> Array:
+    """A vector field of an instance, empty where it was not sent (``None``)."""
+    return np.zeros(0) if value is None else value
 
 
 @dataclass(frozen=True)
@@ -132,17 +152,21 @@ def _float_items(diag: dict[str, Any]) -> dict[str, float]:
 class _Epoch:
     """Everything the eavesdropper keeps about one key (one structure)."""
 
-    structure: dict[str, Any]
+    mechanism: str
+    structure: QPStructure | None = None  # None for a separate-form handshake
     key_id: int = 0
-    instances: dict[int, dict[str, Any]] = field(default_factory=dict)
+    instances: dict[int, QPInstance] = field(default_factory=dict)
     order: list[int] = field(default_factory=list)
-    exact_done: bool = False
-    exact_used: int = 0  # instances the successful exact-spectrum attack used
+    exact_done: bool = False  # no further first attempt of the exact attack (answered, or refused at 2)
+    exact_used: int = 0  # instances the published exact-spectrum answer used
+    exact_used_idx: list[int] = field(default_factory=list)  # their indices
+    exact_result: AttackResult | None = None  # the published exact answer (None: none, or contradicted)
+    exact_confirmed: int = 0  # later instances of the key that agreed with it (issue 16)
     sign_resolved: bool = False
     theorem6: Theorem6Stream | None = None
     theorem3: Theorem3Stream | None = None
     last_paired: int | None = None
-    solutions: dict[int, dict[str, Any]] = field(default_factory=dict)  # answers not yet paired
+    solutions: dict[int, CloudAnswer] = field(default_factory=dict)  # answers not yet paired
     gaps: int = 0  # gaps in the paired (instance, answer) sequence (each breaks Theorem 6's chain)
 
 
@@ -169,7 +193,7 @@ class EavesdropperCore:
         self._handshakes: set[KeyIdentity] = set()
         # Traffic of a key whose structure has not arrived yet (a transient_local structure can
         # be delivered after the first instances): replayed in arrival order once it arrives.
-        self._orphans: list[tuple[str, dict[str, Any]]] = []
+        self._orphans: list[QPInstance | CloudAnswer] = []
 
     def take_refusals(self) -> list[Refusal]:
         """The refusals recorded since the last call (oldest first), and forget them."""
@@ -179,54 +203,53 @@ class EavesdropperCore:
 
     # -- dimensions from the public structure -----------------------------------------
     @staticmethod
-    def dimensions(structure: dict[str, Any]) -> tuple[int, int, int]:
+    def dimensions(structure: QPStructure) -> tuple[int, int, int]:
         """``(N, m, p)`` from the structure: ``nv = Nm``, ``c = 2N(m + p)``."""
-        N = int(structure["horizon"])
-        nv = structure["H"].shape[0]
-        c = structure["G"].shape[0]
+        N = structure.horizon
+        nv = structure.n_variables
+        c = structure.n_constraints
         m = nv // N
         p = c // (2 * N) - m if c else 0
         return N, m, p
 
-    def on_structure(self, structure: dict[str, Any]) -> list[Estimate]:
+    def on_structure(self, structure: QPStructure) -> list[Estimate]:
         """A (new) key's structure; returns estimates that need only the structure."""
         key = key_identity(structure)
-        epoch = int(structure["epoch"])
+        epoch = structure.epoch
         if key in self._epochs or key in self._retired:
             return []
-        N, nv = int(structure["horizon"]), structure["H"].shape[0]
-        if N < 1 or nv == 0 or nv % N or structure["H"].shape != (nv, nv) or structure["G"].shape[1:] not in (
-                (nv,), (0,)):
-            self._refuse("structure", str(structure.get("mechanism", "")), "consistent structure",
-                         f"inconsistent structure of epoch {epoch} (N = {N}, H {structure['H'].shape})",
+        N, nv = structure.horizon, structure.n_variables
+        if N < 1 or nv == 0 or nv % N or structure.H.shape != (nv, nv) or structure.G.shape[1] != nv:
+            self._refuse("structure", structure.mechanism, "consistent structure",
+                         f"inconsistent structure of epoch {epoch} (N = {N}, H {structure.H.shape})",
                          key_id=key[1] if key[0] == "id" else 0)
             return []
-        ep = _Epoch(structure, key_id=key[1] if key[0] == "id" else 0)
+        ep = _Epoch(structure.mechanism, structure, key_id=key[1] if key[0] == "id" else 0)
         self._epochs[key] = ep
         while len(self._epochs) > KEEP_KEYS:  # forget the oldest key (insertion order)
             old = next(iter(self._epochs))
             del self._epochs[old]
             self._retired.append(old)
-        mech = structure["mechanism"]
+        mech = structure.mechanism
         N, m, p = self.dimensions(structure)
         out: list[Estimate] = []
-        if mech == "dense_full" and structure["F"].size and structure["O"].size:
+        F, W, O = structure.F, structure.W, structure.O
+        if mech == "dense_full" and F is not None and W is not None and O is not None:
             # Theorem 2 needs no side knowledge: n is the number of rows of F.
-            res = self._run("theorem2", ep, lambda: theorem2_full(structure["H"], structure["F"], structure["G"],
-                                                                  structure["W"], structure["O"], N, m, p))
+            res = self._run("theorem2", ep, lambda: theorem2_full(structure.H, F, structure.G, W, O, N, m, p))
             if res is not None:
                 out.append(self._publish("theorem2", ep, res, 0, -1, claims_A=True))
         if mech in ("plain", "dense"):
             try:
-                ep.theorem3 = Theorem3Stream(structure["H"], structure["G"], N, m, p, n=self.n)
+                ep.theorem3 = Theorem3Stream(structure.H, structure.G, N, m, p, n=self.n)
             except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
                 self._refuse_exc("theorem3", ep, exc)
         if mech.startswith("affine_permuted"):
             ep.theorem6 = Theorem6Stream(reg=self.theorem6_reg, n=self.n)
-        orphans = [o for o in self._orphans if key_identity(o[1]) == key]
-        self._orphans = [o for o in self._orphans if key_identity(o[1]) != key]
-        for kind, view in orphans:
-            out.extend(self.on_instance(view) if kind == "instance" else self.on_solution(view))
+        orphans = [o for o in self._orphans if key_identity(o) == key]
+        self._orphans = [o for o in self._orphans if key_identity(o) != key]
+        for item in orphans:
+            out.extend(self.on_instance(item) if isinstance(item, QPInstance) else self.on_solution(item))
         return out
 
     @staticmethod
@@ -246,36 +269,34 @@ class EavesdropperCore:
         for k in [k for k in ep.solutions if k not in keep]:
             del ep.solutions[k]
 
-    def _lookup(self, view: dict[str, Any]) -> _Epoch | None:
+    def _lookup(self, item: QPInstance | CloudAnswer) -> _Epoch | None:
         """The key an instance or answer belongs to: by ``key_id``; a message without one (0)
         goes to the newest key of its epoch (what a sender that fills no identifier means)."""
-        ep = self._epochs.get(key_identity(view))
-        if ep is None and not int(view.get("key_id", 0) or 0):
-            same_epoch = [e for e in self._epochs.values() if int(e.structure["epoch"]) == int(view["epoch"])]
+        ep = self._epochs.get(key_identity(item))
+        if ep is None and not item.key_id:
+            epoch = item.key_epoch if isinstance(item, CloudAnswer) else item.epoch
+            same_epoch = [e for e in self._epochs.values() if e.structure is not None and e.structure.epoch == epoch]
             ep = same_epoch[-1] if same_epoch else None
         return ep
 
-    def _orphan(self, kind: str, view: dict[str, Any]) -> list[Estimate]:
+    def _orphan(self, item: QPInstance | CloudAnswer) -> list[Estimate]:
         """Keep traffic of a key not seen yet (its structure may come later); drop that of a forgotten key."""
-        if len(self._orphans) < MAX_ORPHANS and key_identity(view) not in self._retired:
-            self._orphans.append((kind, view))
+        if len(self._orphans) < MAX_ORPHANS and key_identity(item) not in self._retired:
+            self._orphans.append(item)
         return []
 
-    def on_handshake(self, view: dict[str, Any]) -> list[Estimate]:
+    def on_handshake(self, hs: SeparateHandshake) -> list[Estimate]:
         """A separate-form handshake (Section 3): Theorem 1, Corollaries 1–2 or the polynomial
         remark, depending on the (public) mechanism; the whole attack needs nothing else."""
-        hs = view["handshake"]
-        key = key_identity({"key_id": view.get("key_id", 0), "epoch": hs.epoch})
+        key = key_identity(hs)
         if key in self._handshakes:
             return []
         self._handshakes.add(key)
-        ep = _Epoch({"mechanism": hs.mechanism}, key_id=key[1] if key[0] == "id" else 0)
+        ep = _Epoch(hs.mechanism, key_id=key[1] if key[0] == "id" else 0)
         n, m = hs.n, hs.m
         mech = hs.mechanism
         M = hs.M[: n + m, : n + m]
         if hs.degree > 1:
-            from mpc_privacy_cloud.mpc.separate import monomials
-
             def dynamics(x: Array, u: Array) -> Array:
                 return hs.A @ x + hs.B @ u + hs.E_z @ monomials(x, hs.degree) + hs.c_x
 
@@ -297,23 +318,24 @@ class EavesdropperCore:
             res.estimates["eigenvalues"] = res.estimates["eigenvalues_nonzero"]
         return [self._publish(name, ep, res, 0, -1)]
 
-    def on_instance(self, instance: dict[str, Any]) -> list[Estimate]:
+    def on_instance(self, instance: QPInstance) -> list[Estimate]:
         """An instance sent to the cloud."""
         ep = self._lookup(instance)
         if ep is None:
-            return self._orphan("instance", instance)
-        k = int(instance["instance"])
+            return self._orphan(instance)
+        assert ep.structure is not None  # only dense-form keys are looked up
+        k = instance.index
         if k in ep.instances:
             return []  # duplicate
         ep.instances[k] = instance
         ep.order.append(k)
         self.instances_seen += 1
         out: list[Estimate] = []
-        mech = ep.structure["mechanism"]
-        N, m, p = self.dimensions(ep.structure)
+        mech = ep.mechanism
+        p = self.dimensions(ep.structure)[2]
         if ep.theorem3 is not None:
             try:
-                ep.theorem3.update(instance["f"], instance["e"])
+                ep.theorem3.update(_vector(instance.f), _vector(instance.e))
                 res = ep.theorem3.estimate(with_cost_set=False)
             except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
                 self._refuse_exc("theorem3", ep, exc, used=len(ep.order), last=k)
@@ -324,28 +346,91 @@ class EavesdropperCore:
         self._prune(ep)
         uses_exact = mech in ("permuted", "dense_permuted", "affine") or mech.startswith("affine_permuted")
         # From the first instance of the epoch (the bound widths separate the rows), again at
-        # EXACT_SPECTRUM_INSTANCES if that was refused (the bound variation separates them).
-        if uses_exact and not ep.exact_done and len(ep.order) <= EXACT_SPECTRUM_INSTANCES and p > 0:
-            used = len(ep.order)
-            es = [ep.instances[i]["e"] for i in ep.order]
-            exact = self._run("exact_spectrum", ep,
-                              lambda: self._exact_attack(mech)(ep.structure["G"], es, m=m, p=p, N=N, n=self.n),
-                              used=used, last=k, retried=used < EXACT_SPECTRUM_INSTANCES)
-            ep.exact_done = exact is not None or used >= EXACT_SPECTRUM_INSTANCES
-            if exact is not None:
-                ep.exact_used = used
-                out.append(self._publish("exact_spectrum", ep, exact, used, k,
-                                         sign_ambiguous=not exact.diagnostics.get("global_sign_resolved", False)))
+        # EXACT_SPECTRUM_INSTANCES if that was refused (the bound variation separates them). Once
+        # answered, every later instance of the key is checked against the answer (issue 16).
+        if uses_exact and p > 0:
+            if ep.exact_result is not None:
+                out.extend(self._check_exact(ep, k))
+            elif not ep.exact_done and len(ep.order) <= EXACT_SPECTRUM_INSTANCES:
+                used_idx = list(ep.order)
+                exact = self._exact(ep, used_idx, retried=len(used_idx) < EXACT_SPECTRUM_INSTANCES)
+                ep.exact_done = exact is not None or len(used_idx) >= EXACT_SPECTRUM_INSTANCES
+                if exact is not None:
+                    out.append(self._adopt_exact(ep, exact, used_idx))
         return out
 
-    def on_solution(self, solution: dict[str, Any]) -> list[Estimate]:
+    def _exact(self, ep: _Epoch, used_idx: list[int], *, retried: bool = False,
+               sign_reference: object = None) -> AttackResult | None:
+        """The exact-spectrum attack (row-scaled variant for ``*_scaled*``) on the instances ``used_idx``."""
+        assert ep.structure is not None
+        N, m, p = self.dimensions(ep.structure)
+        es = [_vector(ep.instances[i].e) for i in used_idx]
+        G = ep.structure.G
+        attack = self._exact_attack(ep.mechanism)
+        return self._run("exact_spectrum", ep, lambda: attack(G, es, m=m, p=p, N=N, n=self.n,
+                                                              sign_reference=sign_reference),
+                         used=len(used_idx), last=used_idx[-1], retried=retried)
+
+    def _adopt_exact(self, ep: _Epoch, exact: AttackResult, used_idx: list[int]) -> Estimate:
+        """Publish an exact answer and keep it for the checks of later instances."""
+        ep.exact_result, ep.exact_used, ep.exact_used_idx, ep.exact_confirmed = exact, len(used_idx), used_idx, 0
+        exact.diagnostics.setdefault("instances_confirmed", 0)
+        return self._publish("exact_spectrum", ep, exact, len(used_idx), used_idx[-1],
+                             sign_ambiguous=not exact.diagnostics.get("global_sign_resolved", False))
+
+    def _check_exact(self, ep: _Epoch, k: int) -> list[Estimate]:
+        """Check a new instance ``k`` of the key against the published exact answer.
+
+        The answer names the rows of G̃ it read as input constraints (``input_rows``); an input
+        row's bound ``ẽ = P(W − Gr)`` (times D when scaled) has a zero O-row, so it is the same in
+        every instance of the key up to the rounding of ``ẽ`` (``row_pairing.bound_rounding``).
+        The ratio of the largest variation to that bound is ``instance_check_residual``. Agreement
+        counts the instance (``instances_confirmed``; the first agreement republishes the answer
+        with it, so a one-instance answer is seen confirmed); a contradiction revisits the answer:
+        the attack runs again on the answer's instances plus ``k`` (bound variation now separates
+        the rows), and its answer replaces the published one, or its refusal withdraws it.
+        """
+        res = ep.exact_result
+        assert res is not None
+        rows = np.asarray(res.estimates.get("input_rows", np.zeros(0, dtype=np.intp)), dtype=np.intp)
+        ref = _vector(ep.instances[ep.exact_used_idx[0]].e) if ep.exact_used_idx[0] in ep.instances else None
+        new = _vector(ep.instances[k].e)
+        if ref is None or ref.shape != new.shape or rows.size == 0:
+            return []
+        bound = bound_rounding(np.column_stack([ref, new]))
+        check = float(np.abs(new[rows] - ref[rows]).max() / bound) if bound > 0 else float("inf")
+        if check <= 1.0:
+            ep.exact_confirmed += 1
+            res.diagnostics["instances_confirmed"] = ep.exact_confirmed
+            res.diagnostics["instance_check_residual"] = max(check, float(res.diagnostics.get(
+                "instance_check_residual", 0.0)))
+            if ep.exact_confirmed > 1:
+                return []
+            return [self._publish("exact_spectrum", ep, res, ep.exact_used, k,
+                                  sign_ambiguous=not res.diagnostics.get("global_sign_resolved", False))]
+        # Contradicted: the split the answer rests on is wrong. Withdraw it and revisit.
+        ep.exact_result = None
+        if self.latest.get("exact_spectrum") is not None and self.latest["exact_spectrum"].key_id == ep.key_id:
+            del self.latest["exact_spectrum"]
+        used_idx = [*ep.exact_used_idx[:EXACT_SPECTRUM_INSTANCES], k]
+        again = self._exact(ep, used_idx)
+        if again is None:
+            self._refuse("exact_spectrum", ep.mechanism, "contradicted",
+                         f"instance {k} contradicts the published answer (input-row bound variation "
+                         f"{check:.1e} times the rounding bound) and the attack on {len(used_idx)} instances "
+                         "refuses", key_id=ep.key_id, used=len(used_idx), last=k)
+            return []
+        again.diagnostics["revised_after_contradiction"] = 1
+        return [self._adopt_exact(ep, again, used_idx)]
+
+    def on_solution(self, solution: CloudAnswer) -> list[Estimate]:
         """The cloud's answer ζ*_i (status 0/1 = solved)."""
         ep = self._lookup(solution)
         if ep is None:
-            return self._orphan("solution", solution)
-        if ep.theorem6 is None or int(solution["status"]) not in (0, 1):
+            return self._orphan(solution)
+        if ep.theorem6 is None or not solution.ok:
             return []
-        k = int(solution["instance"])
+        k = solution.instance
         if (ep.last_paired is not None and k <= ep.last_paired) or k in ep.solutions:
             return []
         ep.solutions[k] = solution
@@ -380,7 +465,7 @@ class EavesdropperCore:
             solution = ep.solutions.pop(k)
             ep.last_paired = k
             try:
-                stream.update(ep.instances[k]["f"], solution["zeta"])
+                stream.update(_vector(ep.instances[k].f), solution.zeta)
                 res = stream.estimate()
             except (AttackRefused, ValueError, np.linalg.LinAlgError) as exc:
                 self._refuse_exc("theorem6", ep, exc, used=stream.count, last=k)
@@ -395,14 +480,14 @@ class EavesdropperCore:
                 and ep.theorem6.count >= SIGN_REFERENCE_INSTANCES and "exact_spectrum" in self.latest):
             return []
         ep.sign_resolved = True
-        N, m, p = self.dimensions(ep.structure)
-        es = [ep.instances[i]["e"] for i in ep.order[:ep.exact_used]]
-        ref = res.estimates["eigenvalues"]
-        again = self._run("exact_spectrum", ep, lambda: self._exact_attack(ep.structure["mechanism"])(
-            ep.structure["G"], es, m=m, p=p, N=N, n=self.n, sign_reference=ref),
-            used=ep.exact_used, last=ep.last_paired or 0)
+        if ep.exact_result is None or any(i not in ep.instances for i in ep.exact_used_idx):
+            return []
+        again = self._exact(ep, ep.exact_used_idx, sign_reference=res.estimates["eigenvalues"])
         if again is None:
             return []
+        again.diagnostics.update({k: v for k, v in (ep.exact_result.diagnostics.items() if ep.exact_result else ())
+                                  if k in ("instances_confirmed", "instance_check_residual")})
+        ep.exact_result = again
         return [self._publish("exact_spectrum", ep, again, ep.exact_used,
                               ep.last_paired or 0, sign_ambiguous=False)]
 
@@ -426,7 +511,7 @@ class EavesdropperCore:
         """Record the refusal ``exc`` of attack ``name`` on the data of key ``ep``."""
         condition = exc.condition if isinstance(exc, AttackRefused) else type(exc).__name__
         collecting = condition in COLLECTING_CONDITIONS or (retried and condition in RETRY_CONDITIONS)
-        self._refuse(name, str(ep.structure.get("mechanism", "")), condition, str(exc), key_id=ep.key_id,
+        self._refuse(name, ep.mechanism, condition, str(exc), key_id=ep.key_id,
                      used=used, last=last, collecting=collecting)
 
     def _refuse(self, name: str, mechanism: str, condition: str, reason: str, *, key_id: int = 0, used: int = 0,
@@ -451,7 +536,7 @@ class EavesdropperCore:
             "verification_residual" in diag and "verification_bound" in diag
             and float(diag["verification_residual"]) <= float(diag["verification_bound"]))
         estimate = Estimate(
-            attack=name, mechanism=str(ep.structure["mechanism"]), instances_used=int(used), last_instance=int(last),
+            attack=name, mechanism=ep.mechanism, instances_used=int(used), last_instance=int(last),
             eigenvalues=np.asarray(eig if eig is not None else [], dtype=np.complex128),
             A_hat=None if A is None else np.asarray(A, dtype=np.float64),
             B_hat=None if B is None else np.asarray(B, dtype=np.float64),
@@ -465,21 +550,29 @@ class EavesdropperCore:
         return estimate
 
 
-def evaluate(estimate: Estimate, A: Array, B: Array | None = None) -> dict[str, float | None]:
-    """Errors against ground truth (outside the cloud's view): eigenvalue error after optimal
-    matching (min over the global sign where the attack leaves it open), ε_A and ε_B where the
-    attack claims A and B themselves."""
-    from mpc_privacy_attack.attacks.metrics import eig_error
+def evaluate(estimate: Estimate, A: Array, B: Array | None = None) -> dict[str, float | int | None]:
+    """Errors against ground truth (outside the cloud's view).
 
+    Returns ``eig_rel_error``: the eigenvalue error of :func:`~.attacks.metrics.eig_error` (optimal
+    matching, min over the global sign where the attack leaves it open), ``None`` when there is no
+    estimate or when the error is infinite, i.e. the estimate has a different number of
+    eigenvalues than A (JSON has no infinity); ``eig_unmatched``: how many eigenvalues are
+    missing or extra (0 when the counts agree: a positive count means an infinite error);
+    ``eps_A``, ``eps_B``: ε_A and ε_B (eq:A_error_index) where the attack claims A and B themselves.
+    """
     true = np.linalg.eigvals(A)
     err: float | None = None
+    unmatched = 0
     if estimate.eigenvalues.size:
+        unmatched = unmatched_count(true, estimate.eigenvalues)
         err = eig_error(true, estimate.eigenvalues)
         if estimate.sign_ambiguous:
             err = min(err, eig_error(true, -estimate.eigenvalues))
+        if not np.isfinite(err):
+            err = None
     eps_A = eps_B = None
     if estimate.claims_A and estimate.A_hat is not None and estimate.A_hat.shape == A.shape:
         eps_A = float(np.linalg.norm(estimate.A_hat - A) / np.linalg.norm(A))
         if B is not None and estimate.B_hat is not None and estimate.B_hat.shape == B.shape:
             eps_B = float(np.linalg.norm(estimate.B_hat - B) / np.linalg.norm(B))
-    return {"eig_rel_error": err, "eps_A": eps_A, "eps_B": eps_B}
+    return {"eig_rel_error": err, "eig_unmatched": unmatched, "eps_A": eps_A, "eps_B": eps_B}

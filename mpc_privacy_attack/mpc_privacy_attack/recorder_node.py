@@ -25,6 +25,12 @@ existing ``bag_path`` is never overwritten: one ERROR line naming it, exit code 
 Start-up: once every subscription on :data:`~mpc_privacy_cloud.ros.topics.START_TOPICS` has
 matched a publisher (and every publisher the graph knows), the recorder publishes ``True`` on
 ``/recorder/ready`` (latched); a plant started with ``wait_for_recorder`` waits for it.
+
+Sides (issue 14, parameter ``side``): ``plant`` records the private loop on the plant domain
+(:data:`PLANT_SIDE_TOPICS`: the ground truth), ``cloud`` exactly what the cloud sees on the cloud
+domain (:data:`CLOUD_SIDE_TOPICS`: the eavesdropper's evidence), ``all`` every session topic (one
+domain, the layout before issue 14). A cloud-side recorder publishes no ``/recorder/ready`` (only
+the cloud topics exist on the cloud domain; the plant waits for the plant-side recorder).
 """
 
 from __future__ import annotations
@@ -43,7 +49,7 @@ from rclpy.node import Node
 from mpc_privacy_attack.bag import BagError, SessionBagWriter
 from mpc_privacy_cloud.ros import topics
 from mpc_privacy_cloud.ros.main import guarded, run_node
-from mpc_privacy_cloud.ros.params import ParameterError, ParameterSet, absent_path, non_negative
+from mpc_privacy_cloud.ros.params import ParameterError, ParameterSet, absent_path, non_negative, one_of
 
 #: Bytes an MCAP file spends on one message besides its payload: the message record's opcode,
 #: length, channel id, sequence, log and publish times (1 + 8 + 2 + 4 + 8 + 8 = 31) and its
@@ -53,6 +59,14 @@ MCAP_RECORD_OVERHEAD = 47
 TICK_SECONDS = 0.1
 #: At most this many messages are taken from the subscriptions when the bag closes.
 MAX_DRAIN = 100_000
+#: What the plant-side recorder records: the private loop (states and inputs), the ground truth.
+PLANT_SIDE_TOPICS = (topics.PLANT_STATE, topics.PLANT_CONTROL)
+#: What the cloud-side recorder records: everything on the cloud domain a session publishes
+#: (the cloud topics, and the estimates of an eavesdropper there).
+CLOUD_SIDE_TOPICS = (*topics.CLOUD_TOPICS, topics.ATTACK_ESTIMATE)
+#: The recorder's ``side`` parameter: the topics of each side.
+SIDES: dict[str, tuple[str, ...]] = {"all": tuple(topics.SESSION_TOPICS), "plant": PLANT_SIDE_TOPICS,
+                                     "cloud": CLOUD_SIDE_TOPICS}
 
 
 def message_class(msgtype: str) -> Any:
@@ -66,18 +80,30 @@ def message_class(msgtype: str) -> Any:
 class RecorderNode(Node):
     """Records the session topics to ``bag_path`` (parameter ``bag_path``; '' = ./runs/bag-<time>)."""
 
-    def __init__(self, name: str = "recorder", *, bag_path: Path | str | None = None, **kwargs: Any) -> None:
+    def __init__(self, name: str = "recorder", *, bag_path: Path | str | None = None, side: str | None = None,
+                 **kwargs: Any) -> None:
         super().__init__(name, **kwargs)
         self.params = ParameterSet(self, {
-            "bag_path": ("", "output bag directory ('' = runs/bag-<timestamp>); never overwritten", absent_path()),
+            "bag_path": ("", "output bag directory ('' = runs/bag-<timestamp>); with side plant or cloud the "
+                             "session's bag directory, written to <bag_path>/<side>; never overwritten", None),
             "max_bag_size": (1 << 30, "stop recording before the bag's message records exceed this many "
                                       "bytes (0 = no limit)", non_negative),
             "max_duration": (0.0, "stop recording this many seconds after the first recorded message "
                                   "(0 = no limit)", non_negative),
+            "side": ("all", "what to record: plant (states, inputs: the ground truth, plant domain), cloud "
+                            "(what the cloud sees, cloud domain) or all (one domain)", one_of(*SIDES)),
         })
+        self.side = side or self.params["side"]
+        if self.side not in SIDES:
+            raise ParameterError("side", self.side, "one of " + ", ".join(map(repr, SIDES)), node_name=self.get_name())
         path = Path(bag_path or self.params["bag_path"] or f"runs/bag-{datetime.now():%Y%m%d-%H%M%S}")
+        if self.side != "all":  # the two recorders of a session share its bag directory (issue 14)
+            path = path / self.side
+        rule = absent_path()
+        if rule(str(path)):  # an existing bag is never overwritten
+            raise ParameterError("bag_path", str(path), rule.allowed, node_name=self.get_name())
         try:
-            self.writer = SessionBagWriter(path)
+            self.writer = SessionBagWriter(path, topic_types={t: topics.SESSION_TOPICS[t] for t in SIDES[self.side]})
         except (BagError, OSError) as exc:  # e.g. the default runs/bag-<time> of another recorder
             raise ParameterError("bag_path", str(path), f"'' or a path that does not exist yet and can be "
                                  f"created ({exc})", node_name=self.get_name()) from None
@@ -103,12 +129,14 @@ class RecorderNode(Node):
             self.create_subscription(message_class(msgtype), topic,
                                      guarded(self, topic, partial(self._on_message, topic)),
                                      topics.recorder_qos(topic), raw=True)
-            for topic, msgtype in topics.SESSION_TOPICS.items()]
+            for topic, msgtype in topics.SESSION_TOPICS.items() if topic in SIDES[self.side]]
         self._by_topic = {sub.topic_name: sub for sub in self._subs}
         from std_msgs.msg import Bool
 
         self._ready_msg = Bool
-        self._ready_pub = self.create_publisher(Bool, topics.RECORDER_READY, topics.status_qos())
+        # The plant waits for /recorder/ready on its own domain; on the cloud domain no status topic exists.
+        self._ready_pub = (None if self.side == "cloud"
+                           else self.create_publisher(Bool, topics.RECORDER_READY, topics.status_qos()))
         self.ready = False
         self._timer = self.create_timer(TICK_SECONDS, self._tick)
         limits = [f"{self.max_bag_size} bytes" if self.max_bag_size else "",
@@ -124,13 +152,15 @@ class RecorderNode(Node):
         self.queue_high_water = max(self.queue_high_water, self._queued - self._written)
 
     def _matched_all(self) -> bool:
-        return all(topics.peers_matched(self, self._by_topic[t], t, publisher=False) for t in topics.START_TOPICS)
+        return all(topics.peers_matched(self, self._by_topic[t], t, publisher=False)
+                   for t in topics.START_TOPICS if t in self._by_topic)
 
     def _tick(self) -> None:
         """Report readiness once, enforce the duration limit while idle, report writer-thread errors."""
         if not self.ready and self._subs and self._matched_all():
             self.ready = True
-            self._ready_pub.publish(self._ready_msg(data=True))
+            if self._ready_pub is not None:
+                self._ready_pub.publish(self._ready_msg(data=True))
             self.get_logger().info("recorder ready: every session publisher matched")
         errors = sum(self.write_errors.values())
         if errors > self._reported_errors:

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import Any
 
 import numpy as np
 from rclpy.node import Node
 
-from mpc_privacy_cloud.qp import QP_BACKENDS, QPStatus
+from mpc_privacy_cloud.protocol import AnswerStatus, CloudAnswer
+from mpc_privacy_cloud.qp import DEFAULT_EPS, QP_BACKENDS
 from mpc_privacy_cloud.ros import topics
 from mpc_privacy_cloud.ros.main import guarded, run_node
 from mpc_privacy_cloud.ros.msg_convert import (
@@ -26,7 +26,7 @@ from mpc_privacy_cloud.ros.msg_convert import (
     structure_from_msg,
 )
 from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, fraction, non_negative, one_of, positive
-from mpc_privacy_cloud.service import KEEP_KEYS, CloudAnswer, CloudService, StructureError
+from mpc_privacy_cloud.service import KEEP_KEYS, CloudService, StructureError
 
 __all__ = ["CloudNode", "answer_to_msg", "main"]  # answer_to_msg lives in msg_convert (kept importable here)
 
@@ -56,7 +56,7 @@ class CloudNode(Node):
         self.params = ParameterSet(self, {
             "solver": ("clarabel", "QP back-end: clarabel (interior point) | daqp (dual active set, needs H ≻ 0)",
                        one_of(*QP_BACKENDS)),
-            "eps": (1e-9, "Clarabel gap/feasibility tolerance (DAQP: primal feasibility tolerance)", positive),
+            "eps": (DEFAULT_EPS, "Clarabel gap/feasibility tolerance (DAQP: primal feasibility tolerance)", positive),
             "max_iter": (200, "iteration limit (Clarabel: interior-point iterations; DAQP: working-set changes)",
                          positive),
             "time_budget": (0.0, "seconds per solve (0 = no limit)", non_negative),
@@ -84,9 +84,8 @@ class CloudNode(Node):
                                          (QPInstance, topics.QP_INSTANCE, self._on_instance)):
             self.create_subscription(msg_type, topic, guarded(self, topic, handler), reader_qos(topic))
         self.rejected = 0
-        # Instances of a key whose structure has not arrived yet (the two topics are not ordered
-        # with respect to each other): answered as soon as it arrives, or after structure_wait.
-        self._early: list[tuple[float, Any]] = []  # (arrival, QPInstance message)
+        # Instances of a key whose structure has not arrived yet are held by the service
+        # (CloudService.hold): answered as soon as it arrives, or after structure_wait.
         self.create_timer(0.05, self._expire_early)
         self.get_logger().info(f"cloud node up (solver {self.params['solver']}, eps={self.params['eps']:g}, "
                                f"refine {'on' if self.params['refine'] else 'off'})")
@@ -97,13 +96,13 @@ class CloudNode(Node):
 
     def _on_structure(self, msg) -> None:
         try:
-            data = structure_from_msg(msg)
-            self.service.set_structure(data.key_epoch, data.H, data.G, F=data.F, W=data.W, O=data.O,
-                                       key_id=data.key_id)
+            structure = structure_from_msg(msg)
+            self.service.adopt(structure)
         except (MessageError, StructureError) as exc:
             self._warn(f"rejected QP structure of key {msg.key_id:016x}, epoch {msg.key_epoch}: {exc}")
             return
-        self.get_logger().info(f"structure of key {data.key_id:016x}, epoch {data.key_epoch}: {data.H.shape[0]} "
+        self.get_logger().info(f"structure of key {structure.key_id:016x}, epoch {structure.epoch}: "
+                               f"{structure.n_variables} "
                                f"variables, {self.service.n_constraints} constraints, solver "
                                f"{self.service.active_backend} ({len(self.service.held_keys)} keys held)")
         if self.service.fallback_reason:
@@ -113,48 +112,44 @@ class CloudNode(Node):
 
     def _on_handshake(self, msg) -> None:
         try:
-            handshake, horizon = handshake_from_msg(msg)
-            self.service.set_handshake(handshake, horizon)
+            handshake = handshake_from_msg(msg)
+            self.service.adopt(handshake)
         except (MessageError, StructureError) as exc:
             self._warn(f"rejected separate-form handshake of key {msg.key_id:016x}, epoch {msg.key_epoch}: {exc}")
             return
         self.get_logger().info(f"separate-form handshake of key {handshake.key_id:016x}, epoch {msg.key_epoch} "
                                f"({msg.mechanism}): {handshake.n} transformed states, {handshake.m} inputs, "
-                               f"N = {horizon}")
+                               f"N = {handshake.horizon}")
         self._release_early()
 
     def _release_early(self) -> None:
-        """Answer the held instances whose structure is now held, or that waited ``structure_wait``
-        (NO_STRUCTURE: the proxy publishes its structure again); keep the others waiting."""
-        now, wait = time.monotonic(), self.params["structure_wait"]
-        early, self._early = self._early, []
-        for since, msg in early:
-            if self.service.holds(int(msg.key_id), int(msg.key_epoch)) or now - since > wait:
-                self._on_instance(msg, wait=False)
-            else:
-                self._early.append((since, msg))
+        """Publish the answers of the held instances whose structure is now held, or that waited
+        ``structure_wait`` (NO_STRUCTURE: the proxy publishes its structure again)."""
+        for answer in self.service.release(time.monotonic(), self.params["structure_wait"]):
+            self._publish(answer)
 
     def _expire_early(self) -> None:
         """Answer held instances whose structure did not come in time (NO_STRUCTURE, the proxy resends)."""
-        if self._early and time.monotonic() - self._early[0][0] > self.params["structure_wait"]:
+        expiry = self.service.next_expiry(self.params["structure_wait"])
+        if expiry is not None and time.monotonic() > expiry:
             self._release_early()
 
-    def _on_instance(self, msg, wait: bool = True) -> None:
-        missing = not self.service.holds(int(msg.key_id), int(msg.key_epoch))
-        if wait and missing and len(self._early) < 100:
-            self._early.append((time.monotonic(), msg))
-            return
-        if wait and self.params["drop_fraction"] > 0 and self._drop_rng.random() < self.params["drop_fraction"]:
-            self.dropped.append(int(msg.instance))  # simulated loss on the plant–cloud link
-            return
+    def _on_instance(self, msg) -> None:
         try:
             data = instance_from_msg(msg)
         except MessageError as exc:
-            answer = CloudAnswer(int(msg.instance), int(msg.key_epoch), QPStatus.INVALID_INPUT, key_id=int(msg.key_id),
-                                 message=str(exc), solver=self.service.active_backend)
-        else:
-            # the structure of the instance's own key decides the form (dense f̃, or separate x̃ in x0)
-            answer = self.service.solve(data.instance, data.key_epoch, data.f, data.e, data.x0, key_id=data.key_id)
+            self._publish(CloudAnswer(int(msg.instance), int(msg.key_epoch), AnswerStatus.INVALID_INPUT,
+                                      key_id=int(msg.key_id), message=str(exc), solver=self.service.active_backend))
+            return
+        if self.service.hold(data, now=time.monotonic()):
+            return  # its structure has not arrived yet
+        if self.params["drop_fraction"] > 0 and self._drop_rng.random() < self.params["drop_fraction"]:
+            self.dropped.append(int(msg.instance))  # simulated loss on the plant–cloud link
+            return
+        # the structure of the instance's own key decides the form (dense f̃, or separate x̃ in x0)
+        self._publish(self.service.answer(data))
+
+    def _publish(self, answer: CloudAnswer) -> None:
         if not answer.ok:
             self._warn(f"instance {answer.instance}: {answer.status}: {answer.message}")
         self._pub.publish(answer_to_msg(answer))

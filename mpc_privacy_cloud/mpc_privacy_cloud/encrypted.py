@@ -47,6 +47,8 @@ import gmpy2
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc_privacy_cloud.errors import CiphertextError  # defined with the project's other errors
+
 __all__ = [
     "CiphertextError",
     "EncryptedGradientCloud",
@@ -62,10 +64,6 @@ __all__ = [
 ]
 
 IntMatrix = NDArray[np.object_]
-
-
-class CiphertextError(ValueError):
-    """A ciphertext blob is malformed (wrong length, out of range or not a unit mod n²)."""
 
 
 def modulus_bytes(n: int) -> int:

@@ -27,17 +27,31 @@ from __future__ import annotations
 
 import time
 from collections import Counter, OrderedDict
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
-from mpc_privacy_cloud.qp import QP_BACKENDS, QPInputError, QPSolver, QPStatus, make_qp_solver
+from mpc_privacy_cloud.errors import (
+    HessianError,
+    MPCError,
+    MpcPrivacyError,
+    QPInputError,
+    StructureError,
+    UnknownBackendError,
+)
+from mpc_privacy_cloud.mpc.separate import SeparateCloudMPC
+from mpc_privacy_cloud.protocol import (
+    AnswerStatus,
+    CloudAnswer,
+    QPInstance,
+    QPStructure,
+    SeparateHandshake,
+    SeparateInstance,
+)
+from mpc_privacy_cloud.qp import DEFAULT_EPS, QP_BACKENDS, CheckedHessian, QPSolver, QPStatus, make_qp_solver
+from mpc_privacy_cloud.qp import check_hessian as qp_check_hessian
 from mpc_privacy_cloud.qp.refine import CloudRefineError, CloudRefiner
-
-if TYPE_CHECKING:
-    from mpc_privacy_cloud.mpc.separate import SeparateCloudMPC, SeparateHandshake
 
 Array = NDArray[np.float64]
 
@@ -46,68 +60,32 @@ Array = NDArray[np.float64]
 #: instance refreshes its key, so a key in use is never the oldest).
 KEEP_KEYS = 8
 
-#: Relative asymmetry of H̃ tolerated before the structure is refused. H̃ = RᵀHR is formed in
-#: floating point from a symmetric H; its asymmetry is rounding, ~1e-16·‖R‖²‖H‖, far below this.
-SYMMETRY_TOLERANCE = 1e-9
-#: Smallest eigenvalue of H̃ relative to its largest that still counts as PSD (rounding of a
-#: matrix with condition number up to ~1e12 stays above this).
-PSD_TOLERANCE = -1e-10
+#: Instances held at most while their structure is awaited (:meth:`CloudService.hold`); more are
+#: answered at once (NO_STRUCTURE), so a flood of instances of unknown keys cannot grow the cloud.
+MAX_EARLY = 100
+
+#: The status of an answer to an instance of a key whose structure the cloud does not hold.
+NO_STRUCTURE = AnswerStatus.NO_STRUCTURE
 
 
-class StructureError(ValueError):
-    """A QP structure cannot be used (non-square, asymmetric, indefinite, non-finite …)."""
+def check_hessian(H: ArrayLike | CheckedHessian) -> CheckedHessian:
+    """The QP layer's one Hessian check (:func:`mpc_privacy_cloud.qp.base.check_hessian`) for a structure.
 
+    Returns
+    -------
+    CheckedHessian
+        The symmetrised ``H̃`` and its extreme eigenvalues (handed to the back-end, which does not
+        check again).
 
-@dataclass(frozen=True)
-class CloudAnswer:
-    """The cloud's answer to one instance (what ``QPSolution`` carries)."""
-
-    instance: int
-    key_epoch: int
-    status: QPStatus | str
-    zeta: Array = field(default_factory=lambda: np.zeros(0))
-    message: str = ""
-    objective: float = float("nan")
-    iterations: int = 0
-    solve_time: float = 0.0
-    primal_residual: float = float("nan")
-    dual_residual: float = float("nan")
-    solver: str = "clarabel"
-    states: Array = field(default_factory=lambda: np.zeros(0))  # separate form: x̃_0 … x̃_N, row-major
-    key_id: int = 0  # the instance's key identifier, echoed
-    duals: Array = field(default_factory=lambda: np.zeros(0))  # multipliers of G̃ζ ≤ ẽ (empty: none)
-    certified: bool = False  # the cloud's own KKT certificate of (zeta, duals) on the transformed QP
-    refine_time: float = 0.0  # seconds of the refinement (included in solve_time)
-
-    @property
-    def ok(self) -> bool:
-        """True when ``zeta`` is a usable optimum."""
-        return isinstance(self.status, QPStatus) and self.status.ok
-
-
-NO_STRUCTURE = "no_structure"
-
-
-def check_hessian(H: Array) -> Array:
-    """Validate a QP Hessian: square, finite, symmetric and PSD up to rounding; return it symmetrised."""
-    if H.ndim != 2 or H.shape[0] != H.shape[1]:
-        raise StructureError(f"H must be square, got shape {H.shape}")
-    if not np.isfinite(H).all():
-        raise StructureError("H contains NaN or Inf")
-    scale = float(np.abs(H).max(initial=0.0))
-    if scale == 0.0:
-        return H.copy()
-    Hn = H / scale  # the checks are scale-free; dividing first avoids overflow near 1e308
-    if float(np.abs(Hn - Hn.T).max()) > SYMMETRY_TOLERANCE:
-        raise StructureError("H is not symmetric")
+    Raises
+    ------
+    StructureError
+        ``H`` is not square, not finite, asymmetric or indefinite (the message of the check).
+    """
     try:
-        eig = np.linalg.eigvalsh(0.5 * (Hn + Hn.T))
-    except np.linalg.LinAlgError:
-        raise StructureError("H: eigenvalues did not converge") from None
-    top = float(np.max(np.abs(eig)))  # > 0: H ≠ 0 here
-    if eig[0] < PSD_TOLERANCE * top:
-        raise StructureError(f"H is not positive semidefinite (λ_min/|λ|_max = {eig[0] / top:.3g})")
-    return 0.5 * H + 0.5 * H.T
+        return qp_check_hessian(H)
+    except HessianError as exc:
+        raise StructureError(str(exc)) from None
 
 
 @dataclass
@@ -169,7 +147,7 @@ class CloudService:
     def __init__(
         self,
         *,
-        eps: float = 1e-9,
+        eps: float = DEFAULT_EPS,
         max_iter: int = 200,
         time_limit: float | None = None,
         direct_solve_method: str = "qdldl",
@@ -178,7 +156,7 @@ class CloudService:
         refine: bool = True,
     ) -> None:
         if backend not in QP_BACKENDS:
-            raise ValueError(f"unknown QP back-end {backend!r}; known: {', '.join(QP_BACKENDS)}")
+            raise UnknownBackendError(f"unknown QP back-end {backend!r}; known: {', '.join(QP_BACKENDS)}")
         if keep_keys < 1:
             raise ValueError(f"keep_keys must be >= 1, got {keep_keys}")
         self.backend = backend
@@ -196,6 +174,10 @@ class CloudService:
         self.evicted = 0
         #: Exceptions of the refinement by type (the back-end's answer was returned uncertified).
         self.refine_errors: Counter[str] = Counter()
+        #: Instances that arrived before their structure, oldest first (see :meth:`hold`).
+        self._early: list[tuple[float, QPInstance | SeparateInstance]] = []  # (arrival time, instance)
+        #: Instances answered NO_STRUCTURE after waiting in vain for their structure.
+        self.early_expired = 0
 
     # -- what is held -----------------------------------------------------------------
     @property
@@ -275,18 +257,37 @@ class CloudService:
         return held
 
     # -- structures -------------------------------------------------------------------
-    def set_handshake(self, handshake: SeparateHandshake, horizon: int) -> None:
+    def adopt(self, structure: QPStructure | SeparateHandshake) -> None:
+        """Adopt a received structure (dense form) or handshake (separate form) of its own key.
+
+        Raises
+        ------
+        StructureError
+            The structure cannot be used (see :meth:`set_structure`, :meth:`set_handshake`).
+        """
+        if isinstance(structure, SeparateHandshake):
+            self.set_handshake(structure)
+        else:
+            self.set_structure(structure.epoch, structure.H, structure.G, F=structure.F, W=structure.W,
+                               O=structure.O, key_id=structure.key_id)
+
+    def answer(self, instance: QPInstance | SeparateInstance) -> CloudAnswer:
+        """The answer to a received instance, solved with the structure of its own key (which decides
+        the form: a separate-form key reads ``x̃_k`` from ``x0``); never raises, see :meth:`solve`."""
+        if isinstance(instance, SeparateInstance):
+            return self.solve_separate(instance.index, instance.epoch, instance.x_tilde, key_id=instance.key_id)
+        return self.solve(instance.index, instance.epoch, instance.f, instance.e, instance.x0, key_id=instance.key_id)
+
+    def set_handshake(self, handshake: SeparateHandshake, horizon: int | None = None) -> None:
         """Adopt a separate-form handshake (key ``handshake.key_id``): build the cloud's own MPC from it
         (Section 3).
 
         Raises StructureError when the handshake cannot be turned into a convex dense QP.
         """
-        from mpc_privacy_cloud.mpc.separate import SeparateCloudMPC, SeparateMPCError
-
-        try:
+        horizon = handshake.horizon if horizon is None else int(horizon)
+        try:  # SeparateCloudMPC checks its Hessian once (qp.check_hessian) when it builds its solver
             cloud_mpc = SeparateCloudMPC(handshake, horizon, eps=self._eps, refine=self.refine)
-            check_hessian(cloud_mpc.dense.H)
-        except (SeparateMPCError, QPInputError, ValueError, np.linalg.LinAlgError) as exc:
+        except (MPCError, QPInputError, np.linalg.LinAlgError) as exc:  # LinAlgError: lstsq on the data
             raise StructureError(str(exc)) from None
         # SeparateCloudMPC solves with Clarabel
         self._adopt(_Held(key_id=int(handshake.key_id), key_epoch=int(handshake.epoch),
@@ -311,10 +312,11 @@ class CloudService:
         send the dense matrices themselves; instances then carry ``x0`` and the cloud forms
         ``f = Fᵀx0`` and ``e = W + O x0`` (eq:LQ_merged).
         """
-        Hs = check_hessian(np.asarray(H, dtype=np.float64))
-        nv = Hs.shape[0]
-        if nv == 0:
-            raise StructureError("H has no variables")
+        checked = check_hessian(H)  # the one check of this structure: the back-ends do not repeat it
+        Hs = checked.dense()
+        nv = checked.size
+        if np.size(G) % nv:
+            raise StructureError(f"G must have {nv} columns (the size of H), got {np.size(G)} entries")
         G_ = np.asarray(G, dtype=np.float64).reshape(-1, nv) if np.size(G) else np.zeros((0, nv))
         if not np.isfinite(G_).all():
             raise StructureError("G contains NaN or Inf")
@@ -337,19 +339,19 @@ class CloudService:
             try:
                 with np.errstate(all="ignore"):  # extreme (but finite) data: the refiner checks its own
                     refiner = CloudRefiner(Hs, G_)
-            except (CloudRefineError, np.linalg.LinAlgError, ValueError) as exc:
+            except CloudRefineError as exc:
                 refine_reason = str(exc)  # e.g. a singular H̃: answers go out uncertified
         try:
             if self.backend == "daqp":
                 daqp_opts = {k: v for k, v in self._options.items() if k != "direct_solve_method"}
                 try:
-                    solver = make_qp_solver("daqp", Hs, G_, **daqp_opts)
+                    solver = make_qp_solver("daqp", checked, G_, **daqp_opts)
                 except QPInputError as exc:  # e.g. a singular H: Clarabel handles any convex QP
                     active, reason = "clarabel", str(exc)
-                    solver = make_qp_solver("clarabel", Hs, G_, **self._options)
+                    solver = make_qp_solver("clarabel", checked, G_, **self._options)
             else:
-                solver = make_qp_solver("clarabel", Hs, G_, **self._options)
-        except (QPInputError, ValueError, np.linalg.LinAlgError) as exc:
+                solver = make_qp_solver("clarabel", checked, G_, **self._options)
+        except QPInputError as exc:  # the project's refusal only: a numpy ValueError here is a bug
             raise StructureError(str(exc)) from None
         self._adopt(_Held(key_id=int(key_id), key_epoch=int(key_epoch), n_vars=nv, n_constraints=G_.shape[0],
                           backend=active, fallback_reason=reason, solver=solver, F=F_, W=W_, O=O_,
@@ -364,20 +366,18 @@ class CloudService:
         return self._solve_separate(held, instance, x_tilde)
 
     def _solve_separate(self, held: _Held, instance: int, x_tilde: Array) -> CloudAnswer:
-        from mpc_privacy_cloud.mpc.separate import SeparateInstance, SeparateMPCError
-
         key_id, key_epoch = held.key_id, held.key_epoch
         if held.separate is None:
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, key_id=key_id, solver=held.backend,
+            return CloudAnswer(instance, key_epoch, AnswerStatus.INVALID_INPUT, key_id=key_id, solver=held.backend,
                                message="a transformed state for a dense-form structure (f is missing)")
         try:
             sol = held.separate.solve(SeparateInstance(index=instance, epoch=key_epoch, key_id=key_id,
                                                        x_tilde=np.asarray(x_tilde, dtype=np.float64)))
-        except (SeparateMPCError, QPInputError, ValueError) as exc:
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=str(exc), solver="clarabel",
+        except MpcPrivacyError as exc:  # a refused instance (SeparateMPCError, ProtocolError …), not a bug
+            return CloudAnswer(instance, key_epoch, AnswerStatus.INVALID_INPUT, message=str(exc), solver="clarabel",
                                key_id=key_id)
         ok = sol.status.ok
-        return CloudAnswer(instance=instance, key_epoch=key_epoch, status=sol.status, key_id=key_id,
+        return CloudAnswer(instance=instance, key_epoch=key_epoch, status=AnswerStatus.of(sol.status), key_id=key_id,
                            zeta=sol.u_tilde.reshape(-1) if ok else np.zeros(0),
                            states=sol.x_tilde.reshape(-1) if ok else np.zeros(0),
                            message="" if sol.status is QPStatus.SOLVED else sol.status.value,
@@ -405,23 +405,30 @@ class CloudService:
         self, instance: int, key_epoch: int, f: Array | None, e: Array | None, x0: Array | None = None,
         *, key_id: int = 0,
     ) -> CloudAnswer:
-        """Solve one instance with the structure of its key; never raises — problems come back as a
-        status and a message, and every answer carries ``key_id``.
+        """Solve one instance with the structure of its key; never raises for bad data — problems come
+        back as a status and a message, and every answer carries ``key_id``.
 
         A separate-form key takes its transformed state ``x̃_k`` in ``x0`` (and no ``f``).
+
+        Raises
+        ------
+        Exception
+            Only on a bug: an exception that is not one of the project's
+            (:class:`~mpc_privacy_cloud.errors.MpcPrivacyError`), e.g. a numpy ``ValueError`` of a
+            shape slip in a back-end, is not turned into an answer (the node's guard counts it).
         """
         held = self._lookup(instance, key_epoch, key_id)
         if isinstance(held, CloudAnswer):
             return held
         if held.separate is not None:
             if f is not None and np.size(f):
-                return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, key_id=key_id, solver=held.backend,
+                return CloudAnswer(instance, key_epoch, AnswerStatus.INVALID_INPUT, key_id=key_id, solver=held.backend,
                                    message="a dense-form instance (f) for a separate-form handshake")
             return self._solve_separate(held, instance, np.zeros(0) if x0 is None else x0)
         assert held.solver is not None
         data = self._instance_data(held, f, e, x0)
         if isinstance(data, str):
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=data, solver=held.backend,
+            return CloudAnswer(instance, key_epoch, AnswerStatus.INVALID_INPUT, message=data, solver=held.backend,
                                key_id=key_id)
         f_, e_ = data
         problem = None
@@ -434,13 +441,13 @@ class CloudService:
         elif np.isnan(e_).any() or np.isneginf(e_).any():
             problem = "e contains NaN or -Inf"
         if problem is not None:
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=problem, solver=held.backend,
+            return CloudAnswer(instance, key_epoch, AnswerStatus.INVALID_INPUT, message=problem, solver=held.backend,
                                key_id=key_id)
         start = time.perf_counter()
         try:
             res = held.solver.solve(f_, e_)
-        except (QPInputError, ValueError) as exc:
-            return CloudAnswer(instance, key_epoch, QPStatus.INVALID_INPUT, message=str(exc), solver=held.backend,
+        except QPInputError as exc:  # the back-end's refusal; any other exception is a bug and propagates
+            return CloudAnswer(instance, key_epoch, AnswerStatus.INVALID_INPUT, message=str(exc), solver=held.backend,
                                key_id=key_id)
         wall = time.perf_counter() - start
         status, zeta, duals = res.status, res.x, np.asarray(res.y, dtype=np.float64).reshape(-1)
@@ -453,7 +460,7 @@ class CloudService:
             try:
                 with np.errstate(all="ignore"):
                     ans = held.refiner.refine(res.x, duals if duals.size == held.n_constraints else None, f_, e_)
-            except (CloudRefineError, np.linalg.LinAlgError, ValueError) as exc:
+            except (CloudRefineError, np.linalg.LinAlgError) as exc:  # a numpy ValueError is a bug: propagates
                 self.refine_errors[type(exc).__name__] += 1  # counted; the back-end's answer goes out
                 ans = None
             if ans is not None:
@@ -467,7 +474,7 @@ class CloudService:
         ok = status.ok
         base = float(res.solve_time) if res.solve_time > 0 else wall
         return CloudAnswer(
-            instance=instance, key_epoch=key_epoch, status=status, key_id=key_id,
+            instance=instance, key_epoch=key_epoch, status=AnswerStatus.of(status), key_id=key_id,
             zeta=zeta if ok else np.zeros(0),
             message="" if status is QPStatus.SOLVED else status.value,
             objective=objective, iterations=iterations,
@@ -476,3 +483,42 @@ class CloudService:
             solver=held.backend, duals=duals if ok and duals.size == held.n_constraints else np.zeros(0),
             certified=certified, refine_time=refine_time,
         )
+
+    # -- instances that arrive before their structure ------------------------------------
+    def hold(self, instance: QPInstance | SeparateInstance, *, now: float) -> bool:
+        """Hold an instance whose structure has not arrived yet (the structure and instance topics
+        are not ordered with respect to each other); True when held, False when it is to be answered
+        now (:meth:`answer`: its structure is held, or :data:`MAX_EARLY` instances already wait).
+
+        A held instance is answered by :meth:`release` once its structure is adopted, or with
+        NO_STRUCTURE once it waited longer than the caller's ``wait`` (the proxy then sends the
+        structure again). ``now``: seconds of the caller's monotonic clock.
+        """
+        if self.holds(instance.key_id, instance.epoch) or len(self._early) >= MAX_EARLY:
+            return False
+        self._early.append((float(now), instance))
+        return True
+
+    @property
+    def early(self) -> int:
+        """How many instances are held waiting for their structure."""
+        return len(self._early)
+
+    def release(self, now: float, wait: float) -> list[CloudAnswer]:
+        """Answer the held instances whose structure is held now, or that waited more than ``wait``
+        seconds at time ``now`` (NO_STRUCTURE, counted in :attr:`early_expired`), in arrival order;
+        the others keep waiting."""
+        early, self._early = self._early, []
+        out: list[CloudAnswer] = []
+        for since, instance in early:
+            if self.holds(instance.key_id, instance.epoch) or now - since > wait:
+                answer = self.answer(instance)
+                self.early_expired += int(answer.status == NO_STRUCTURE)
+                out.append(answer)
+            else:
+                self._early.append((since, instance))
+        return out
+
+    def next_expiry(self, wait: float) -> float | None:
+        """The time the oldest held instance stops waiting (``None`` when none is held)."""
+        return self._early[0][0] + wait if self._early else None

@@ -11,3 +11,8 @@ proxy:
     local_polish: false          # true: re-solve locally (polish) instead of verifying the cloud's KKT certificate
     solution_timeout: 1.0        # seconds to wait for the cloud before the fallback input
     seed_file: ""
+    # The gateway between two DDS domains (issue 14); launch files set the domains.
+    plant_domain_id: -1          # plant side (-1 = ROS_DOMAIN_ID); always LOCALHOST, never a static peer
+    cloud_domain_id: -1          # cloud side, only the cloud topics (-1 = the plant domain: no boundary)
+    cloud_discovery_range: LOCALHOST  # ROS_AUTOMATIC_DISCOVERY_RANGE of the cloud side
+    cloud_static_peers: ""       # ROS_STATIC_PEERS of the cloud side, e.g. the cloud host's address

@@ -49,6 +49,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from mpc_privacy_plant.errors import CertificateError  # defined with the project's other errors
 from mpc_privacy_plant.mechanisms.keys import DenseKey
 
 Array = NDArray[np.float64]
@@ -80,10 +81,6 @@ REASONS = ("ok", "no_duals", "malformed", "not_finite", "stationarity", "primal_
            "dual_feasibility", "complementarity")
 Reason = Literal["ok", "no_duals", "malformed", "not_finite", "stationarity", "primal_feasibility",
                  "dual_feasibility", "complementarity"]
-
-
-class CertificateError(ValueError):
-    """Bad certifier set-up (shapes, a key of another size, ``H`` not positive definite)."""
 
 
 @dataclass(frozen=True)

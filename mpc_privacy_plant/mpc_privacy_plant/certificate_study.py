@@ -24,11 +24,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.qp import make_qp_solver
+from mpc_privacy_cloud.protocol import cloud_qp_data
+from mpc_privacy_cloud.qp import DEFAULT_EPS, make_qp_solver
 from mpc_privacy_cloud.qp.refine import CloudRefiner
 from mpc_privacy_plant.certificate import KKTCertifier
 from mpc_privacy_plant.closed_loop import run_closed_loop
-from mpc_privacy_plant.mechanisms.dense import DenseMechanism, cloud_qp_data, relative_error
+from mpc_privacy_plant.errors import ReferenceSolveError
+from mpc_privacy_plant.mechanisms.dense import DenseMechanism, relative_error
 from mpc_privacy_plant.mechanisms.keys import DenseKey
 from mpc_privacy_plant.models import PlantModel, load_model
 
@@ -53,13 +55,14 @@ DENSE_MECHANISMS = ("dense", "dense_full", "dense_permuted", "affine", "affine_p
 #: 1e−8 leaves two orders for Clarabel and still proves that both found the same optimum.
 REFERENCE_AGREEMENT = 1e-8
 _CLOUD_OPTIONS: dict[str, dict[str, float | int]] = {  # CloudService's defaults
-    "clarabel": {"eps": 1e-9, "max_iter": 200},
-    "daqp": {"eps": 1e-9, "max_iter": 1000},
+    "clarabel": {"eps": DEFAULT_EPS, "max_iter": 200},
+    "daqp": {"eps": DEFAULT_EPS, "max_iter": 1000},
 }
 
 
-class ReferenceError(RuntimeError):
-    """The two reference solves of the plain problem disagree (or one failed)."""
+#: The historical name of :class:`~mpc_privacy_plant.errors.ReferenceSolveError` (the two reference
+#: solves of the plain problem disagree, or one failed); it shadows a built-in, so new code uses the other.
+ReferenceError = ReferenceSolveError
 
 
 @dataclass(frozen=True)
@@ -160,7 +163,7 @@ def measure_certificates(*, model: PlantModel | None = None, mechanisms: Sequenc
         xs = study_states(model, N, trajectory, random, seed)
         pairs = [(mpc.linear_term(x), mpc.rhs(x)) for x in xs]
         z_ref, disagreement = reference_solution(mpc.H, mpc.G, pairs)
-        local = make_qp_solver("daqp", mpc.H, mpc.G, eps=1e-9)
+        local = make_qp_solver("daqp", mpc.H, mpc.G, eps=DEFAULT_EPS)
         local_times = []
         for q, e in pairs:
             t0 = time.perf_counter()

@@ -14,7 +14,11 @@ each step with ``q = Fᵀx_k`` and ``b = W + O x_k``; the first input block of
 
 A privacy mechanism plugs in as any callable ``(k, x_k) -> u_k`` (an array of
 shape ``(m,)``) or ``(k, x_k) -> ControlStep`` when it has a QP status and a
-solve time to report.
+solve time to report. The closed-loop experiments with a cloud use the one
+in-process pipeline (``mpc_privacy_attack.system.pipeline.Pipeline``: proxy core
+→ cloud service → taps), which is such a controller; this package defines only
+the loop and the controller shape and never imports the attack package (the
+dependency direction is attack → plant → cloud).
 
 No rclpy import.
 """
@@ -30,7 +34,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mpc_privacy_cloud.mpc.dense import DenseMPC
-from mpc_privacy_cloud.qp import ClarabelQPSolver, QPResult, QPStatus
+from mpc_privacy_cloud.qp import DEFAULT_EPS, ClarabelQPSolver, QPResult, QPStatus
+from mpc_privacy_plant.errors import ClosedLoopError  # defined with the project's other errors
 from mpc_privacy_plant.models import PlantModel, Scenario
 
 __all__ = [
@@ -49,10 +54,6 @@ Array = NDArray[np.float64]
 #: feasibility 1e-9 (scaled), so applied inputs can overshoot a bound by ~1e-9;
 #: 1e-6 counts only real violations.
 CONSTRAINT_TOL = 1e-6
-
-
-class ClosedLoopError(RuntimeError):
-    """The closed loop cannot continue (bad controller output or unrecoverable QP failure)."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +78,7 @@ class DenseMPCController:
     the step ``fallback=True``.
     """
 
-    def __init__(self, model: PlantModel, N: int, *, eps: float = 1e-9) -> None:
+    def __init__(self, model: PlantModel, N: int, *, eps: float = DEFAULT_EPS) -> None:
         self.model = model
         self.dense: DenseMPC = model.dense(N)
         self.solver = ClarabelQPSolver(self.dense.H, self.dense.G, eps=eps)

@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from mpc_privacy_cloud.mpc.dense import DenseMPC, build_dense_mpc
 from mpc_privacy_cloud.mpc.lti import is_controllable, is_observable
+from mpc_privacy_plant.errors import ModelFileError  # defined with the project's other errors
 
 __all__ = [
     "DEFAULT_MODEL_FILE",
@@ -84,10 +85,6 @@ _SINGULAR_RTOL = 1e-10
 # Symmetry / definiteness of cost matrices read from a text file (values with
 # a few significant digits): 1e-9 relative.
 _COST_RTOL = 1e-9
-
-
-class ModelFileError(ValueError):
-    """A model file (or model dictionary) is malformed; the message names the field."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,10 +18,21 @@ matched every subscriber the graph knows (at least the proxy, and a recorder wit
 the ends no node can observe, see :mod:`mpc_privacy_cloud.ros.topics`). After ``start_timeout``
 seconds the plant starts anyway and says once, in a WARN line, what it did not get. The plant
 exits after ``steps`` steps (``ros2 run``, ``ros2 launch``), 0 = run until shut down.
+
+Memory (issue 17): the log of what the plant applied (:class:`PlantLog`) keeps the newest
+``history`` steps (:class:`~mpc_privacy_plant.ring.BoundedList`); by default (``history = -1``) a
+run of ``steps`` steps keeps them all (its summary needs them) and a run without end
+(``steps = 0``) keeps :data:`DEFAULT_HISTORY`, so a plant that runs for days stays bounded.
+
+The state message's ``float64[]`` fields are filled with ``array.array('d')`` built from the
+bytes of the numpy vector (:func:`_wire`): rclpy's generated setter converts a numpy array
+element by element, an ``array.array`` it takes as it is.
 """
 
 from __future__ import annotations
 
+import array
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -33,22 +44,62 @@ from rclpy.node import Node
 
 from mpc_privacy_cloud.ros import topics
 from mpc_privacy_cloud.ros.main import guarded, run_node
-from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, non_negative, one_of, positive
+from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, in_range, non_negative, one_of, positive
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.plant_sim import PlantSimulator
+from mpc_privacy_plant.ring import TRIM_FRACTION, BoundedList
+
+#: Steps a plant without an end (``steps = 0``) keeps in its log unless ``history`` says otherwise.
+DEFAULT_HISTORY = 10_000
 
 
 @dataclass
 class PlantLog:
-    """Everything the plant applied, for the session summary."""
+    """What the plant applied, for the session summary: the newest ``limit`` steps (0 = all) of
+    each record, and the counts of the whole run.
 
-    x: list[np.ndarray] = field(default_factory=list)
-    y: list[np.ndarray] = field(default_factory=list)
-    u: list[np.ndarray] = field(default_factory=list)
-    source: list[int] = field(default_factory=list)
-    latency: list[float] = field(default_factory=list)  # state published → input applied, seconds
+    The records are :class:`~mpc_privacy_plant.ring.BoundedList` s trimmed *together* by
+    :meth:`trim` (entry ``i`` of ``x``, ``y``, ``u``, ``source`` and ``latency`` is the same step,
+    ``u.dropped + i``); ``x`` and ``y`` hold one entry more, the state after the last step.
+    """
+
+    limit: int = 0
+    x: BoundedList[np.ndarray] = field(default_factory=BoundedList)
+    y: BoundedList[np.ndarray] = field(default_factory=BoundedList)
+    u: BoundedList[np.ndarray] = field(default_factory=BoundedList)
+    source: BoundedList[int] = field(default_factory=BoundedList)
+    latency: BoundedList[float] = field(default_factory=BoundedList)  # state published → input applied, seconds
     holds: int = 0
     rejected_inputs: int = 0
+
+    @property
+    def capacity(self) -> int | None:
+        """Most steps of ``u`` ever held (``None``: unbounded); trimmed back to ``limit`` beyond it."""
+        return self.limit + math.ceil(TRIM_FRACTION * self.limit) if self.limit else None
+
+    def trim(self) -> None:
+        """Drop the oldest steps of every record at once when ``u`` holds more than :attr:`capacity`."""
+        cap = self.capacity
+        if cap is None or len(self.u) <= cap:
+            return
+        excess = len(self.u) - self.limit
+        for record in (self.x, self.y, self.u, self.source, self.latency):
+            n = min(excess, len(record))
+            del record[:n]
+            record.dropped += n
+
+
+def _wire(values: np.ndarray) -> array.array:
+    """A ``float64[]`` field value: ``values`` as ``array.array('d')`` (a copy, made from its bytes)."""
+    return array.array("d", np.ascontiguousarray(values, dtype=np.float64).reshape(-1).tobytes())
+
+
+def history_limit(history: int, steps: int) -> int:
+    """Steps a plant's log keeps (0 = all): ``history`` if it is ``>= 0``, else all of a run of
+    ``steps > 0`` steps and :data:`DEFAULT_HISTORY` of a run without end (``steps = 0``)."""
+    if history >= 0:
+        return history
+    return 0 if steps > 0 else DEFAULT_HISTORY
 
 
 class PlantNode(Node):
@@ -70,12 +121,14 @@ class PlantNode(Node):
                                     "WARN (0 = wait forever)", non_negative, DYNAMIC),
             "start_settle": (0.5, "seconds the start conditions must hold before step 0 (covers the matches "
                                   "no node can observe)", non_negative, DYNAMIC),
+            "history": (-1, "steps of x, y, u kept in memory (0 = all; -1 = all of a finite run, "
+                            f"{DEFAULT_HISTORY} without end)", in_range(-1)),
         })
         if model is None:
             model = load_model(self.params["model_file"] or None, scenario=self.params["scenario"] or None)
         self.model = model
         self.sim = PlantSimulator(model)
-        self.log = PlantLog()
+        self.log = PlantLog(limit=history_limit(int(self.params["history"]), int(self.params["steps"])))
         from mpc_privacy_msgs.msg import ControlInput, PlantState
 
         self._state_msg = PlantState
@@ -127,8 +180,8 @@ class PlantNode(Node):
     def _publish_state(self) -> None:
         msg = self._state_msg(step=self.sim.k)
         msg.header.stamp = self.get_clock().now().to_msg()
-        msg.x = self.sim.x.copy()
-        msg.y = self.sim.y
+        msg.x = _wire(self.sim.x)
+        msg.y = _wire(self.sim.y)
         self._published_at = time.perf_counter()
         self._pub.publish(msg)
 
@@ -146,6 +199,7 @@ class PlantNode(Node):
         self.log.source.append(source)
         if self._published_at is not None:
             self.log.latency.append(time.perf_counter() - self._published_at)
+        self.log.trim()
         self.sim.step(u)
         steps = self.params["steps"]
         if steps and self.sim.k >= steps:

@@ -22,6 +22,11 @@ are steps too, so they collide with ours) is ignored and counted, never applied 
 fallback by itself; an answer that says the cloud lacks, or holds a wrong, structure of our key
 (NO_STRUCTURE, or INVALID_INPUT for an instance we built) makes the proxy publish its structure
 and the instance again, once per instance.
+
+The deadline of an answer is the core's too (no ROS timer logic in the node): an instance
+requested with ``now`` is awaited from then on (:meth:`ProxyCore.awaiting`), its answer ends the
+wait, and :meth:`ProxyCore.overdue` turns every instance awaited longer than the timeout at time
+``now`` into its fallback decision. Times are seconds of any monotonic clock the caller chooses.
 """
 
 from __future__ import annotations
@@ -33,19 +38,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_privacy_cloud.mpc.separate import SeparateHandshake, SeparateInstance, SeparateSolution
+from mpc_privacy_cloud.errors import MpcPrivacyError
+from mpc_privacy_cloud.protocol import QPInstance, QPStructure, SeparateHandshake, SeparateInstance, SeparateSolution
 from mpc_privacy_cloud.qp import QPStatus
 from mpc_privacy_plant.mechanisms import (
     MECHANISMS,
     SEPARATE_VARIANTS,
-    DenseMechanismError,
     MechanismError,
     SeparateMechanism,
-    SeparateMechanismError,
     UnknownInstanceError,
     make_mechanism,
 )
-from mpc_privacy_plant.mechanisms.dense import QPInstance, QPStructure
 from mpc_privacy_plant.mechanisms.keys import DistributionName
 from mpc_privacy_plant.mechanisms.separate import UNCERTIFIABLE
 from mpc_privacy_plant.models import PlantModel
@@ -86,6 +89,7 @@ class Decision:
     solution_error: float = float("nan")
     z_raw: Array | None = None  # the cloud's answer mapped back, before anything the proxy does
     certified: bool = False  # the applied plan passed the KKT certificate
+    local_fallback: bool = False  # local polish only: it did not refine, z is the mapped-back answer
 
 
 @dataclass
@@ -169,6 +173,7 @@ class ProxyCore:
         self._pending: dict[int, Array] = {}  # step -> state, for the plain checks
         self._instances: dict[int, QPInstance | SeparateInstance] = {}  # step -> instance, to send again
         self._resent: set[int] = set()  # steps whose instance was sent again after a mismatch
+        self._waiting: dict[int, float] = {}  # step -> time its instance was sent (deadline bookkeeping)
 
     @property
     def key_id(self) -> int:
@@ -180,11 +185,18 @@ class ProxyCore:
         return self.mechanism.owns(int(key_id))
 
     # -- towards the cloud ----------------------------------------------------------
-    def request(self, k: int, x_k: Array) -> tuple[QPStructure | SeparateHandshake | None,
-                                                    QPInstance | SeparateInstance]:
+    def request(self, k: int, x_k: Array, *, now: float | None = None) -> tuple[
+            QPStructure | SeparateHandshake | None, QPInstance | SeparateInstance]:
         """The instance for step ``k`` (and the structure, or the separate-form handshake, if its
-        epoch was not published yet)."""
+        epoch was not published yet).
+
+        ``now``: the time the instance is sent; it is then awaited until answered or
+        :meth:`overdue` (``None``: no deadline is kept, e.g. in-process, where the answer comes
+        back in the same call chain).
+        """
         instance = self.mechanism.instance(k, x_k)
+        if now is not None:
+            self._waiting[int(k)] = float(now)
         self._pending[int(k)] = np.asarray(x_k, dtype=np.float64).copy()
         self._instances[int(k)] = instance
         for old in [s for s in self._pending if s < k - 64]:
@@ -216,6 +228,36 @@ class ProxyCore:
         if isinstance(self.mechanism, SeparateMechanism):
             return self.N * self.mechanism.handshake_of(k).m
         return int(self.mpc.H.shape[0])
+
+    # -- deadlines --------------------------------------------------------------------
+    def awaiting(self, k: int) -> bool:
+        """True while instance ``k`` was sent with a deadline and neither answered nor overdue."""
+        return int(k) in self._waiting
+
+    @property
+    def waiting(self) -> int:
+        """How many instances are awaited."""
+        return len(self._waiting)
+
+    def overdue(self, now: float, timeout: float) -> list[Decision]:
+        """The fallback decisions of the instances awaited for more than ``timeout`` seconds at
+        time ``now`` (same clock as :meth:`request`), oldest first; they are no longer awaited,
+        so a late answer to them is ignored and counted (:data:`UNEXPECTED`).
+
+        Raises ValueError for a negative or non-finite ``timeout``.
+        """
+        if not np.isfinite(timeout) or timeout < 0:
+            raise ValueError(f"timeout must be a finite number >= 0, got {timeout!r}")
+        late = sorted((since, k) for k, since in self._waiting.items() if now - since > timeout)
+        out = []
+        for _, k in late:
+            del self._waiting[k]
+            out.append(self.fallback(k))
+        return out
+
+    def forget_waiting(self) -> None:
+        """Stop awaiting every instance (e.g. when the node is deactivated); no decision is made."""
+        self._waiting.clear()
 
     # -- from the cloud -------------------------------------------------------------
     def screen(self, k: int, key_id: int, *, awaited: bool = True, mismatch: bool = False,
@@ -263,9 +305,11 @@ class ProxyCore:
         (``ok=False``: the cloud failed; ``duals=None`` or empty: none were sent).
 
         Separate form: ``zeta`` is the ũ sequence and ``states`` the predicted x̃ sequence.
-        The time of this call is appended to :attr:`proxy_seconds`.
+        The time of this call is appended to :attr:`proxy_seconds`; instance ``k`` is no longer
+        awaited afterwards, whatever the decision.
         """
         t0 = time.perf_counter()
+        self._waiting.pop(int(k), None)
         try:
             return self._answer(k, zeta, ok=ok, reason=reason, states=states, duals=duals)
         finally:
@@ -287,14 +331,14 @@ class ProxyCore:
                 return self._reject(k, "solution contains NaN or Inf")
             mech = self.mechanism
             lam = None if duals is None or not np.size(duals) else np.asarray(duals, dtype=np.float64).reshape(-1)
-            certified = False
+            certified = local_fallback = False
             z_raw: Array | None
             if isinstance(mech, SeparateMechanism):
                 rec = mech.recover(k, self._separate_solution(mech, k, zeta_, states))
                 z_raw = rec.z_raw
                 self.verified += 1
                 if self.local_polish:
-                    z = rec.z
+                    z, local_fallback = rec.z, bool(rec.fallback)
                     if rec.refine is not None:
                         self.local_seconds.append(rec.refine.seconds)
                 else:
@@ -308,7 +352,7 @@ class ProxyCore:
                     z, certified = scert.z, True
             elif self.local_polish:
                 rec = mech.recover(k, zeta_)
-                z, z_raw = rec.z, rec.z_raw
+                z, z_raw, local_fallback = rec.z, rec.z_raw, bool(rec.fallback)
                 self.verified += 1
                 if rec.refine is not None:
                     self.local_seconds.append(rec.refine.seconds)
@@ -319,8 +363,8 @@ class ProxyCore:
                 if not cert.certified:
                     return self._reject(k, UNCERTIFIED + cert.reason, z_raw=z_raw)
                 z, certified = cert.z, True
-        except (DenseMechanismError, SeparateMechanismError, KeyError, ValueError) as exc:
-            return self._reject(k, str(exc))
+        except MpcPrivacyError as exc:  # the project's refusals (mechanism, certificate, protocol) only:
+            return self._reject(k, str(exc))  # a numpy ValueError of a shape slip is a bug and propagates
         if not np.isfinite(z).all():
             return self._reject(k, "recovered plan is not finite", z_raw=z_raw)
         G, rhs = self.mpc.G, self.mpc.rhs(x)
@@ -332,7 +376,8 @@ class ProxyCore:
         self._instances.pop(int(k), None)
         self.counters.decisions[SOURCE_MPC] += 1
         self.certified += int(certified)
-        return Decision(step=int(k), u=u0, source=SOURCE_MPC, z=z, z_raw=z_raw, certified=certified)
+        return Decision(step=int(k), u=u0, source=SOURCE_MPC, z=z, z_raw=z_raw, certified=certified,
+                        local_fallback=local_fallback)
 
     def _separate_solution(self, mech: SeparateMechanism, k: int, u_tilde: Array,
                            states: Array | None) -> SeparateSolution | Array:

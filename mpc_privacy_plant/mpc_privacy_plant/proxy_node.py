@@ -10,6 +10,22 @@ the fallback input. All the logic is in :class:`mpc_privacy_plant.proxy_core.Pro
 The key seed, when a reproducible experiment needs one, is read from the file named by the
 ``seed_file`` parameter (or given to the constructor in-process): never a ROS parameter, which
 any node on the network could read.
+
+**The gateway between two DDS domains (issue 14).** The proxy process holds two rclpy contexts.
+The *plant domain* (``plant_domain_id``; the node itself, its lifecycle and parameter services,
+``/plant/state``, ``/plant/control``, ``/proxy/ready``) is always confined to this host
+(``LOCALHOST``, no static peer). The *cloud domain* (``cloud_domain_id``, with its own
+``cloud_discovery_range`` and ``cloud_static_peers``) holds only the cloud-facing node, of the same
+name, which has just the cloud topics (structure, handshake, instance, solution), no parameter
+services and no ``/rosout``: the key, the states and the inputs never reach it. ``ros2 lifecycle``
+and ``ros2 param`` talk to the proxy on the plant domain (the cloud cannot drive the key holder's
+life cycle). ``cloud_domain_id = -1`` keeps the old single-domain layout (a warning says so).
+Discovery settings are per context (rcl reads them in ``rclpy.init``), but LOCALHOST only stops a
+participant from *looking* beyond this host: its sockets listen on every interface. So the proxy
+executable also runs with a loopback-only Fast DDS transport (``executables.proxy``,
+:func:`mpc_privacy_cloud.ros.domains.loopback_profile`); Fast DDS reads that profile once per
+process, for both contexts, so on two hosts the cloud side reaches the cloud host through the
+relay (:mod:`mpc_privacy_plant.relay_node`, which never holds the key), not directly.
 """
 
 from __future__ import annotations
@@ -24,20 +40,38 @@ from typing import Any
 
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 
-from mpc_privacy_cloud.mpc.separate import SeparateHandshake
+from mpc_privacy_cloud.errors import MpcPrivacyError
+from mpc_privacy_cloud.protocol import QPStructure, SeparateHandshake
 from mpc_privacy_cloud.ros import topics
+from mpc_privacy_cloud.ros.domains import (
+    DISCOVERY_RANGES,
+    DOMAIN_ID_ENV,
+    LARGEST_VALID_DOMAIN,
+    PEERS_ENV,
+    RANGE_ENV,
+    init_context,
+)
 from mpc_privacy_cloud.ros.main import guarded, run_node
 from mpc_privacy_cloud.ros.msg_convert import (
     MessageError,
+    answer_from_msg,
     handshake_to_msg,
     instance_to_msg,
     structure_to_msg,
     vector_from_msg,
 )
-from mpc_privacy_cloud.ros.params import CONFIGURABLE, DYNAMIC, ParameterSet, non_negative, one_of, positive
+from mpc_privacy_cloud.ros.params import (
+    CONFIGURABLE,
+    DYNAMIC,
+    ParameterError,
+    ParameterSet,
+    in_range,
+    non_negative,
+    one_of,
+    positive,
+)
 from mpc_privacy_msgs.msg import QPSolution as _Solution
 from mpc_privacy_plant.mechanisms import MECHANISMS
-from mpc_privacy_plant.mechanisms.dense import QPStructure
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.proxy_core import (
     FOREIGN_KEY,
@@ -48,6 +82,7 @@ from mpc_privacy_plant.proxy_core import (
     Decision,
     ProxyCore,
 )
+from mpc_privacy_plant.ring import BoundedList
 
 _SOLVED_CODES = (_Solution.STATUS_SOLVED, _Solution.STATUS_ALMOST_SOLVED)
 #: Statuses that say the cloud lacks, or holds a wrong, structure for our instance: publish it again.
@@ -87,6 +122,7 @@ def _transition(label: str) -> Callable[[Callable[..., TransitionCallbackReturn]
 
 
 class ProxyNode(LifecycleNode):
+
     """Key-holding privacy proxy between the plant and the cloud (a managed node, ros2/demos ``lifecycle_py``).
 
     * *configure* reads the key parameters (writable while unconfigured), loads the model, creates
@@ -104,8 +140,12 @@ class ProxyNode(LifecycleNode):
     transitions through the lifecycle services.
     """
 
+    #: Decisions (and solve times) kept in :attr:`decisions`, the newest (a session's summary reads
+    #: them; each decision carries its step, so the kept ones still match the plant's log).
+    decisions_kept = 10_000
+
     def __init__(self, name: str = "proxy", *, model: Any = None, seed: int | None = None,
-                 autostart: bool | None = None, **kwargs: Any) -> None:
+                 autostart: bool | None = None, cloud_context: Any = None, **kwargs: Any) -> None:
         # Everything the transitions create or drop exists from here on (None while unconfigured).
         self._model = model
         self._seed = seed
@@ -129,10 +169,15 @@ class ProxyNode(LifecycleNode):
         self._timer: Any = None
         self._deferred_state: Any = None
         self._cloud_seen = False
-        self._waiting: dict[int, float] = {}
-        self.decisions: list[Decision] = []
-        self.solve_times: list[float] = []
+        # the newest decisions_kept decisions and cloud solve times (issue 17: bounded memory)
+        self.decisions: BoundedList[Decision] = BoundedList(self.decisions_kept)
+        self.solve_times: BoundedList[float] = BoundedList(self.decisions_kept)
+        # The cloud-facing side (issue 14): this node itself on one domain, else a node of the same
+        # name in the cloud domain's context (``_owned_cloud_context``: made here, shut down here).
+        self.cloud_node: Any = None
+        self._owned_cloud_context: Any = None
         super().__init__(name, **kwargs)
+        self.cloud_node = self
         self.params = ParameterSet(self, {
             "model_file": ("", "YAML model file ('' = the built-in quadruple tank)", None, CONFIGURABLE),
             "scenario": ("", "disturbance scenario ('' = the model file's own)", one_of("", "authors", "paper"),
@@ -151,7 +196,16 @@ class ProxyNode(LifecycleNode):
                                None),
             "autostart": (True, "configure and activate on start (false: wait for the lifecycle services, "
                                 "e.g. launch_ros LifecycleNode(autostart=True))", None),
+            "plant_domain_id": (-1, "DDS domain of the plant side (-1 = ROS_DOMAIN_ID); discovery LOCALHOST, "
+                                    "no static peers", in_range(-1, LARGEST_VALID_DOMAIN)),
+            "cloud_domain_id": (-1, "DDS domain of the cloud side, only the cloud topics (-1 = the plant "
+                                    "domain: no boundary)", in_range(-1, LARGEST_VALID_DOMAIN)),
+            "cloud_discovery_range": ("LOCALHOST", "ROS_AUTOMATIC_DISCOVERY_RANGE of the cloud side",
+                                      one_of(*DISCOVERY_RANGES)),
+            "cloud_static_peers": ("", "ROS_STATIC_PEERS of the cloud side (';'-separated hosts, e.g. the cloud "
+                                       "host's address)", None),
         }, configurable=self._unconfigured)
+        self._open_cloud_side(cloud_context)
         self._guard_change_state()
         if autostart is None:
             autostart = bool(self.params["autostart"])
@@ -160,6 +214,73 @@ class ProxyNode(LifecycleNode):
                 self.trigger_activate()
             else:  # nothing to serve with: run_node ends the process with this code
                 self.finished, self.exit_code = True, 1
+
+    def _open_cloud_side(self, cloud_context: Any) -> None:
+        """Create the cloud-facing node (issue 14): in ``cloud_context`` when given (in-process),
+        else, with ``cloud_domain_id`` set, in a context of that domain made here with the
+        ``cloud_discovery_range`` / ``cloud_static_peers`` of the parameters.
+
+        Raises :class:`~mpc_privacy_cloud.ros.params.ParameterError` when ``plant_domain_id`` is not
+        this node's domain or ``cloud_domain_id`` equals it.
+        """
+        from rclpy.node import Node
+
+        plant = self.context.get_domain_id()
+        wanted_plant, cloud = int(self.params["plant_domain_id"]), int(self.params["cloud_domain_id"])
+        if wanted_plant >= 0 and wanted_plant != plant:
+            raise ParameterError("plant_domain_id", wanted_plant, f"-1 or the domain of the proxy's context ({plant})",
+                                 node_name=self.get_name())
+        if cloud_context is None and cloud >= 0:
+            if cloud == plant:
+                raise ParameterError("cloud_domain_id", cloud, f"-1 or a domain other than the plant's ({plant})",
+                                     node_name=self.get_name())
+            self._owned_cloud_context = cloud_context = init_context(
+                cloud, discovery_range=self.params["cloud_discovery_range"],
+                static_peers=self.params["cloud_static_peers"])
+        if cloud_context is None or cloud_context is self.context:
+            self.get_logger().warning("one DDS domain for plant and cloud: every node on it reads the plant's states "
+                                      "and inputs (set cloud_domain_id for the two-domain gateway)")
+            return
+        from rclpy.parameter import Parameter
+
+        # No service at all on the cloud domain: no parameters, no type descriptions (rcl's
+        # ~/get_type_description, on unless this parameter says otherwise), no /rosout.
+        self.cloud_node = Node(self.get_name(), namespace=self.get_namespace(), context=cloud_context,
+                               use_global_arguments=False, enable_rosout=False, start_parameter_services=False,
+                               parameter_overrides=[Parameter("start_type_description_service", value=False)])
+        self.get_logger().info(f"gateway: plant domain {plant} (this host only), cloud domain "
+                               f"{cloud_context.get_domain_id()} (cloud topics only)")
+
+    @property
+    def gateway_nodes(self) -> list[Any]:
+        """This node and, with two domains, its cloud-facing node (what an executor must spin)."""
+        return [self] if self.cloud_node is self or self.cloud_node is None else [self, self.cloud_node]
+
+    @property
+    def executor(self) -> Any:
+        """The executor of this node (rclpy's ``Node.executor``)."""
+        return LifecycleNode.executor.fget(self)  # type: ignore[attr-defined]  # rclpy's property, seen as overloaded
+
+    @executor.setter
+    def executor(self, new_executor: Any) -> None:
+        """Join ``new_executor`` with the cloud-facing node too (so ``executor.add_node(proxy)`` spins both)."""
+        LifecycleNode.executor.fset(self, new_executor)  # type: ignore[attr-defined]
+        if self.cloud_node is not None and self.cloud_node is not self:
+            if new_executor is None:
+                current = self.cloud_node.executor
+                if current is not None:
+                    current.remove_node(self.cloud_node)
+            self.cloud_node.executor = new_executor
+
+    def _cloud_publisher(self, msg_type: Any, topic: str, qos: Any) -> Any:
+        """A lifecycle publisher of the cloud-facing node (managed by this node's transitions)."""
+        if self.cloud_node is self:
+            return self.create_lifecycle_publisher(msg_type, topic, qos)
+        from rclpy.lifecycle import LifecyclePublisher
+
+        pub = self.cloud_node.create_publisher(msg_type, topic, qos, publisher_class=LifecyclePublisher)
+        self.add_managed_entity(pub)
+        return pub
 
     def _guard_change_state(self) -> None:
         """Answer ``success=False`` to a transition the current state does not have.
@@ -220,21 +341,20 @@ class ProxyNode(LifecycleNode):
             core = ProxyCore(model, self.params["horizon"], self.params["mechanism"],
                              distribution=self.params["key_distribution"], seed=seed,
                              rekey_every=rekey, local_polish=self.params["local_polish"])
-        except (OSError, ValueError) as exc:
+        except MpcPrivacyError as exc:  # the project's refusal (mechanism, key); a numpy error is a bug: counted
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
-        self._structure_pub = self.create_lifecycle_publisher(QPStructure, topics.QP_STRUCTURE,
-                                                              topics.structure_qos())
-        self._handshake_pub = self.create_lifecycle_publisher(SeparateHandshake, topics.SEPARATE_HANDSHAKE,
-                                                              topics.structure_qos())
-        self._instance_pub = self.create_lifecycle_publisher(QPInstance, topics.QP_INSTANCE, topics.stream_qos())
+        self._structure_pub = self._cloud_publisher(QPStructure, topics.QP_STRUCTURE, topics.structure_qos())
+        self._handshake_pub = self._cloud_publisher(SeparateHandshake, topics.SEPARATE_HANDSHAKE,
+                                                    topics.structure_qos())
+        self._instance_pub = self._cloud_publisher(QPInstance, topics.QP_INSTANCE, topics.stream_qos())
         self._control_pub = self.create_lifecycle_publisher(ControlInput, topics.PLANT_CONTROL, topics.stream_qos())
         from std_msgs.msg import Bool
 
         self._ready_pub = self.create_lifecycle_publisher(Bool, topics.PROXY_READY, topics.status_qos())
         self._ready_state = None
         self._ever_ready = False
-        self._solution_sub = self.create_subscription(
+        self._solution_sub = self.cloud_node.create_subscription(
             QPSolution, topics.QP_SOLUTION, guarded(self, topics.QP_SOLUTION, self._on_solution),
             topics.stream_qos())
         self._state_sub = self.create_subscription(
@@ -287,7 +407,8 @@ class ProxyNode(LifecycleNode):
             return
         self._ready_checked = now
         if not self._ever_ready:
-            ready = topics.cloud_matched(self, solution_sub=self._solution_sub, instance_pub=self._instance_pub,
+            ready = topics.cloud_matched(self.cloud_node, solution_sub=self._solution_sub,
+                                         instance_pub=self._instance_pub,
                                          structure_pubs={topics.QP_STRUCTURE: self._structure_pub,
                                                          topics.SEPARATE_HANDSHAKE: self._handshake_pub})
         else:
@@ -304,7 +425,8 @@ class ProxyNode(LifecycleNode):
     @_transition("deactivate")
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         """Stop serving (the key is kept until cleanup); pending instances are forgotten."""
-        self._waiting.clear()
+        if self.core is not None:
+            self.core.forget_waiting()
         self._deferred_state = None
         if self._ready_pub is not None and self._ready_pub.is_activated:  # latched: a late plant reads it
             from std_msgs.msg import Bool
@@ -336,23 +458,41 @@ class ProxyNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def destroy_node(self) -> None:
-        """Drop the key also when the node is destroyed without a shutdown transition (in-process use)."""
+        """Drop the key also when the node is destroyed without a shutdown transition (in-process use);
+        destroy the cloud-facing node, and shut down the cloud context if this node made it."""
         self._drop()
+        if self.cloud_node is not None and self.cloud_node is not self:
+            executor = self.cloud_node.executor
+            if executor is not None:
+                executor.remove_node(self.cloud_node)
+            self.cloud_node.destroy_node()
+        self.cloud_node = None
+        if self._owned_cloud_context is not None:
+            import rclpy
+
+            rclpy.try_shutdown(context=self._owned_cloud_context)
+            self._owned_cloud_context = None
         super().destroy_node()
 
     def _drop(self) -> None:
         """Forget the key (and the seed that would make it again) and every entity created on configure."""
         self.core = None
         self._seed = None
-        self._waiting.clear()
         self._deferred_state = None
-        for attr in ("_solution_sub", "_state_sub"):
+        cloud = self.cloud_node if self.cloud_node is not None else self
+        for attr, owner in (("_solution_sub", cloud), ("_state_sub", self)):
             if getattr(self, attr) is not None:
-                self.destroy_subscription(getattr(self, attr))
+                owner.destroy_subscription(getattr(self, attr))
                 setattr(self, attr, None)
-        for attr in ("_structure_pub", "_handshake_pub", "_instance_pub", "_control_pub", "_ready_pub"):
-            if getattr(self, attr) is not None:
-                self.destroy_lifecycle_publisher(getattr(self, attr))
+        for attr, owner in (("_structure_pub", cloud), ("_handshake_pub", cloud), ("_instance_pub", cloud),
+                            ("_control_pub", self), ("_ready_pub", self)):
+            pub = getattr(self, attr)
+            if pub is not None:
+                if owner is self:
+                    self.destroy_lifecycle_publisher(pub)
+                else:  # a managed entity of this node that lives on the cloud-facing node
+                    self._managed_entities.discard(pub)
+                    owner.destroy_publisher(pub)
                 setattr(self, attr, None)
         if self._timer is not None:
             self.destroy_timer(self._timer)
@@ -373,7 +513,7 @@ class ProxyNode(LifecycleNode):
             self._deferred_state = msg
             return
         k = int(msg.step)
-        if k in self._waiting:
+        if self._held.awaiting(k):
             return  # a repeated state of a step already sent to the cloud
         try:
             x = vector_from_msg(msg.x, "x", size=self._held.model.n)
@@ -382,13 +522,12 @@ class ProxyNode(LifecycleNode):
             self._decide(self._held.fallback(k, f"invalid state: {exc}"))
             return
         try:
-            structure, instance = self._held.request(k, x)
-        except ValueError as exc:  # e.g. a state the mechanism refuses
+            structure, instance = self._held.request(k, x, now=time.monotonic())  # awaited from now
+        except MpcPrivacyError as exc:  # e.g. a state the mechanism refuses (a numpy ValueError: a bug)
             self._decide(self._held.fallback(k, f"cannot issue the instance: {exc}"))
             return
         if structure is not None:
             self._publish_structure(structure)
-        self._waiting[k] = time.perf_counter()
         self._instance_pub.publish(instance_to_msg(instance))
 
     def _on_solution(self, msg) -> None:
@@ -397,7 +536,7 @@ class ProxyNode(LifecycleNode):
         k = int(msg.instance)
         # The key identifier first: another proxy on this domain numbers its instances by step too.
         solved = int(msg.status) in _SOLVED_CODES
-        screening = self._held.screen(k, int(msg.key_id), awaited=k in self._waiting,
+        screening = self._held.screen(k, int(msg.key_id), awaited=self._held.awaiting(k),
                                      mismatch=int(msg.status) in _MISMATCH_CODES,
                                      size=len(msg.zeta) if solved else None)
         if screening.action == SCREEN_IGNORE:
@@ -424,13 +563,13 @@ class ProxyNode(LifecycleNode):
         reason = f"cloud status {int(msg.status)}"
         if ok:
             try:
-                zeta = vector_from_msg(msg.zeta, "zeta")
-                states = vector_from_msg(msg.states, "states") if len(msg.states) else None
-                duals = vector_from_msg(msg.duals, "duals") if len(msg.duals) else None
+                answer = answer_from_msg(msg)
+                zeta = answer.zeta
+                states = answer.states if answer.states.size else None
+                duals = answer.duals if answer.duals.size else None
             except MessageError as exc:
                 ok, reason = False, f"malformed solution: {exc}"
         self.solve_times.append(float(msg.solve_time))
-        del self._waiting[k]
         decision = self._held.answer(k, zeta, ok=ok, reason=reason, states=states, duals=duals)
         if decision.source != SOURCE_MPC:
             self.get_logger().warning(f"instance {k}: fallback ({decision.reason})", throttle_duration_sec=2.0)
@@ -438,9 +577,9 @@ class ProxyNode(LifecycleNode):
 
     def _publish_structure(self, structure: QPStructure | SeparateHandshake) -> None:
         if isinstance(structure, SeparateHandshake):
-            self._handshake_pub.publish(handshake_to_msg(structure, self._held.N))
+            self._handshake_pub.publish(handshake_to_msg(structure))
         else:
-            self._structure_pub.publish(structure_to_msg(structure, self._held.N))
+            self._structure_pub.publish(structure_to_msg(structure))
 
     def _check_deadlines(self) -> None:
         if not self._serving():
@@ -449,12 +588,10 @@ class ProxyNode(LifecycleNode):
         if self._deferred_state is not None and self._cloud_present():
             msg, self._deferred_state = self._deferred_state, None
             self._on_state(msg)
-        now = time.perf_counter()
-        for k, since in list(self._waiting.items()):
-            if now - since > self.params["solution_timeout"]:
-                del self._waiting[k]
-                self.get_logger().warning(f"instance {k}: no answer in time, fallback", throttle_duration_sec=2.0)
-                self._decide(self._held.fallback(k))
+        for decision in self._held.overdue(time.monotonic(), self.params["solution_timeout"]):
+            self.get_logger().warning(f"instance {decision.step}: no answer in time, fallback",
+                                      throttle_duration_sec=2.0)
+            self._decide(decision)
 
     def _decide(self, decision: Decision) -> None:
         from mpc_privacy_msgs.msg import ControlInput
@@ -466,8 +603,56 @@ class ProxyNode(LifecycleNode):
         self._control_pub.publish(msg)
 
 
+def _start_parameters(args: list[str], names: tuple[str, ...], node_name: str = "proxy") -> dict[str, Any]:
+    """The values that ``args`` (``--ros-args … -p name:=value``, ``--params-file FILE``) give the
+    parameters ``names`` of node ``node_name``, later ones winning as in rcl; what ``args`` does not set is left out.
+
+    rcl parses these only when the context is initialised, but the plant domain must be known
+    before (it is the context's domain). Params files: the sections ``/**``, ``**``, ``/*``,
+    ``node_name`` and ``/node_name``; values are YAML, like rcl's.
+    """
+    import yaml
+
+    out: dict[str, Any] = {}
+    keys = ("/**", "**", "/*", node_name, f"/{node_name}")
+    i, in_ros = 0, False
+    while i < len(args):
+        arg = args[i]
+        if arg == "--ros-args":
+            in_ros = True
+        elif arg == "--":
+            in_ros = False
+        elif in_ros and arg in ("-p", "--param") and i + 1 < len(args):
+            name, sep, value = args[i + 1].partition(":=")
+            if sep and name in names:
+                out[name] = yaml.safe_load(value)
+            i += 1
+        elif in_ros and arg == "--params-file" and i + 1 < len(args):
+            with open(args[i + 1], encoding="utf-8") as fh:
+                tree = yaml.safe_load(fh) or {}
+            for key in keys:
+                section = (tree.get(key) or {}).get("ros__parameters") or {}
+                out.update({n: section[n] for n in names if n in section})
+            i += 1
+        i += 1
+    return out
+
+
 def main(args: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run mpc_privacy_plant proxy``."""
+    """Entry point of ``ros2 run mpc_privacy_plant proxy``.
+
+    The plant-side (default) context is made on ``plant_domain_id`` (when given) with discovery
+    ``LOCALHOST`` and no static peer, whatever the environment says; the node makes the cloud side's
+    context from its parameters (:meth:`ProxyNode._open_cloud_side`).
+    """
+    import os
+
+    start = _start_parameters(list(sys.argv[1:] if args is None else args), ("plant_domain_id",))
+    plant = start.get("plant_domain_id", -1)
+    if isinstance(plant, int) and not isinstance(plant, bool) and 0 <= plant <= LARGEST_VALID_DOMAIN:
+        os.environ[DOMAIN_ID_ENV] = str(plant)  # (another value is refused by the parameter's rule)
+    os.environ[RANGE_ENV] = "LOCALHOST"
+    os.environ.pop(PEERS_ENV, None)
     return run_node(ProxyNode, args)
 
 

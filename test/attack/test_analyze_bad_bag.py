@@ -36,9 +36,9 @@ BAD_INSTANCE = 10_000  # far beyond the session's instances, so a bad one never 
 
 def _session(tmp: Path, mechanism: str) -> Path:
     summary = run_session(SessionConfig(mechanism=mechanism, horizon=HORIZON, steps=STEPS, seed=5,
-                                        domain_id=TEST_DOMAIN_ID, progress=False), tmp)
+                                        domain_id=TEST_DOMAIN_ID, progress=False, single_domain=True), tmp)
     assert summary["callback_errors"] == {}  # the bad messages are added to the bag afterwards, not sent
-    return tmp / "bag"
+    return tmp / "bag"  # one domain, one bag holding every topic (the two-bag layout: test/system/test_boundary.py)
 
 
 @pytest.fixture(scope="module")
@@ -106,9 +106,9 @@ def _bad_messages() -> list[tuple[str, bytes, str | None, str]]:
             h=Matrix(rows=2, cols=2, data=[1.0, 0.0, 0.0, nan]), g=Matrix(rows=1, cols=10, data=[1.0] * 10),
             **extra)), None, "h: contains NaN or Inf"),
         (topics.QP_STRUCTURE, serialize_message(QPStructure(
-            key_epoch=0, mechanism="affine_permuted", horizon=HORIZON, n_vars=10,
+            key_epoch=0, mechanism="affine_permuted", horizon=HORIZON, n_vars=10, n_constraints=2,
             h=Matrix(rows=10, cols=10, data=list(np.eye(10).ravel())),
-            g=Matrix(rows=2, cols=3, data=[1.0] * 6), **extra)), None, "g: G̃ has 3 columns, H̃ has 10"),
+            g=Matrix(rows=2, cols=3, data=[1.0] * 6), **extra)), None, "g: expected cols = 10, got 3"),
         (topics.QP_INSTANCE, serialize_message(QPInstance(instance=BAD_INSTANCE, key_epoch=0, f=[0.0] * 3,
                                                           e=[1.0] * 40, x0=[0.0])), None, "f, e: 3 and 40 entries"),
         (topics.QP_INSTANCE, serialize_message(QPInstance(instance=BAD_INSTANCE + 1, key_epoch=0,

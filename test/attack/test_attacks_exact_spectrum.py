@@ -24,10 +24,10 @@ from mpc_privacy_attack.attacks import AttackRefused
 from mpc_privacy_attack.attacks.exact_spectrum import (
     ExactSpectrumError,
     exact_spectrum_attack,
-    rekey_study,
     signed_permutations,
 )
 from mpc_privacy_attack.attacks.ho_kalman import block_hankel
+from mpc_privacy_attack.studies.rekey import rekey_study
 from mpc_privacy_cloud.mpc.dense import build_dense_mpc, markov_blocks
 from mpc_privacy_plant.mechanisms import make_mechanism
 from mpc_privacy_plant.models import load_model, quadruple_tank_continuous, random_stable_model
@@ -246,8 +246,11 @@ def test_quadruple_tank_spectrum_from_one_instance(tank, N):
     res = exact_spectrum_attack(Gt, es, N=N, n=4)
     assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
     assert res.diagnostics["instances"] == 1
-    assert res.diagnostics["separated_by"] == "bound_width+structure"
-    assert res.diagnostics["width_splits"] == 2 and res.diagnostics["fitting_split_orders"] == [4]
+    assert res.diagnostics["separated_by"].startswith("bound_width+structure")
+    # width classes of two channels each (u: 2, 2; y: 4, 4) may mix inputs and outputs: the structure
+    # gives every candidate split; the true one is the only one of least order
+    orders = res.diagnostics["fitting_split_orders"]
+    assert res.diagnostics["width_splits"] == 2 and orders[0] == 4 and orders.count(4) == 1
     assert np.allclose(np.sort(res.estimates["u_range"]), 2.0) and np.allclose(res.estimates["y_range"], 4.0)
 
 
@@ -256,7 +259,8 @@ def test_quadruple_tank_one_instance_order_unknown(tank):
     rng = np.random.default_rng(21)
     Gt, es, _ = transformed(tank.A, tank.B, tank.C, 20, rng, u_max=tank.u_max, y_max=tank.y_max, instances=1)
     res = exact_spectrum_attack(Gt, es, N=20)
-    assert res.diagnostics["fitting_split_orders"] == [4, 6]
+    orders = res.diagnostics["fitting_split_orders"]
+    assert orders[0] == 4 and orders.count(4) == 1 and 6 in orders
     assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
 
 
@@ -293,27 +297,36 @@ def test_one_instance_with_repeated_widths():
                             instances=1)
     res = exact_spectrum_attack(Gt, es, N=12, n=3)
     assert res.diagnostics["width_classes"] == 3 and res.diagnostics["width_splits"] == 2
-    assert res.diagnostics["separated_by"] == "bound_width+structure"
+    assert res.diagnostics["separated_by"].startswith("bound_width+structure")
     assert spectrum_error(np.linalg.eigvals(model.A), res.estimates["eigenvalues"]) < SPEC_TOL
     assert np.allclose(np.sort(res.estimates["u_range"]), [2.0, 2.0, 6.0])
-    # m = 1, p = 2 with equal output widths: classes of N (input) and 2N pairs; the count alone decides.
+    # m = 1, p = 2 with equal output widths: classes of N (input) and 2N pairs. The count fits one
+    # union of classes, but the 2N class might hold the input and one output (issue 16): the
+    # structure decides.
     model = random_stable_model(3, 1, 2, rng=rng)
     Gt, es, _ = transformed(model.A, model.B, model.C, 12, rng, instances=1)
     res = exact_spectrum_attack(Gt, es, N=12, n=3)
-    assert res.diagnostics["separated_by"] == "bound_width" and res.diagnostics["width_splits"] == 1
+    assert res.diagnostics["separated_by"] == "bound_width+structure:span_flag"
+    assert res.diagnostics["width_splits"] == 1
     assert spectrum_error(np.linalg.eigvals(model.A), res.estimates["eigenvalues"]) < SPEC_TOL
 
 
 @pytest.mark.parametrize(("u_max", "y_max"), [([1.0, 1.0], [1.0, 1.0]), ([1.0, 1.0], [1.0, 3.0]),
                                               ([1.0, 2.0], [2.0, 1.0])])
 def test_refuses_single_instance_when_widths_coincide(tank, u_max, y_max):
-    # An input width equals an output width: no union of width classes has exactly the N·m
-    # input pairs, and a single instance has no bound variation either.
+    # An input width equals an output width: no union of width classes is the true split, and a
+    # single instance has no bound variation either. The structure of G̃ (span groups and
+    # block-Toeplitz alignment per time step) still splits the rows (issue 16): the answer is
+    # the true spectrum, or a named refusal, never a wrong one.
     rng = np.random.default_rng(12)
     Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, u_max=u_max, y_max=y_max, instances=1)
-    with pytest.raises(AttackRefused) as exc:
-        exact_spectrum_attack(Gt, es, N=10, n=4)
-    assert exc.value.condition == "rows_separable"
+    try:
+        res = exact_spectrum_attack(Gt, es, N=10, n=4)
+    except AttackRefused as exc:
+        assert exc.condition in ("rows_separable", "span_flag", "alignment_unique")
+    else:
+        assert res.diagnostics["separated_by"] == "bound_width+structure:span_flag"
+        assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
     # Two instances with different states fall back to the bound variation.
     Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, u_max=u_max, y_max=y_max, instances=2)
     res = exact_spectrum_attack(Gt, es, N=10, n=4)
@@ -327,12 +340,17 @@ def test_identical_instances(tank):
     rng = np.random.default_rng(13)
     x = rng.standard_normal(4)
     Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, states=[x, x, x], y_max=np.ones(2))
-    with pytest.raises(AttackRefused) as exc:
-        exact_spectrum_attack(Gt, es, N=10, n=4)
-    assert exc.value.condition == "rows_separable"
+    # identical instances carry no bound variation: like one instance, the structure decides
+    try:
+        res = exact_spectrum_attack(Gt, es, N=10, n=4)
+    except AttackRefused as exc:
+        assert exc.condition in ("rows_separable", "span_flag", "alignment_unique")
+    else:
+        assert res.diagnostics["separated_by"] == "bound_width+structure:span_flag"
+        assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
     Gt, es, _ = transformed(tank.A, tank.B, tank.C, 10, rng, states=[x, x, x])
     res = exact_spectrum_attack(Gt, es, N=10, n=4)
-    assert res.diagnostics["separated_by"] == "bound_width+structure"
+    assert res.diagnostics["separated_by"].startswith("bound_width+structure")
     assert spectrum_error(np.linalg.eigvals(tank.A), res.estimates["eigenvalues"]) < SPEC_TOL
 
 
@@ -422,7 +440,7 @@ def test_no_key_material_in_text(tank):
         assert f"{value:.4f}"[:7] not in text
     Gt, es, (R, _, _) = transformed(tank.A, tank.B, tank.C, 10, rng, y_max=np.ones(2), instances=1)
     with pytest.raises(AttackRefused) as exc:
-        exact_spectrum_attack(Gt, es, N=10, n=4)
+        exact_spectrum_attack(Gt, es, N=10, n=3)  # the data show order 4: order_consistent
     assert f"{R[0, 0]:.4f}"[:7] not in str(exc.value)
 
 
@@ -468,9 +486,14 @@ def test_single_width_split_is_verified_not_trusted(N):
         rng = np.random.default_rng(seed)
         X = [model.x0, *rng.uniform(-3.0, 3.0, (2, model.n))]
         es = [mech.instance(k, x).e for k, x in enumerate(X)]
-        with pytest.raises(AttackRefused) as exc:
-            exact_spectrum_attack(mech.structure().G, es[:1], N=N, n=4)
-        assert exc.value.condition == "data_reproduced"
+        # One instance: the single count-consistent width split is wrong (its data show more than
+        # n = 4 modes, or a weak one at the rounding level); the structure finds the true split.
+        try:
+            one = exact_spectrum_attack(mech.structure().G, es[:1], N=N, n=4)
+        except AttackRefused as exc:
+            assert exc.condition in ("data_reproduced", "order_consistent", "order_identifiable", "rows_separable")
+        else:
+            assert spectrum_error(lam, one.estimates["eigenvalues"]) < tol
         # More instances separate the rows by bound variation: the true split, verified.
         res = exact_spectrum_attack(mech.structure().G, es, N=N, n=4)
         assert res.diagnostics["separated_by"] == "instances:bound_variation"
@@ -481,7 +504,7 @@ def test_single_width_split_is_verified_not_trusted(N):
         try:
             res = exact_spectrum_attack(mech.structure().G, es, N=N)
         except AttackRefused as refusal:
-            assert refusal.condition in ("data_reproduced", "N >= 2n+1")
+            assert refusal.condition in ("data_reproduced", "N >= 2n+1", "order_identifiable")
         else:
             assert spectrum_error(lam, res.estimates["eigenvalues"]) < tol
 
@@ -490,9 +513,11 @@ def test_single_split_sweep_has_no_wrong_exact_answer():
     # m != p with u_1's width equal to y_1's, one instance: the shared-width class holds two
     # channels, so the only union of classes with m channels leaves u_1 or takes y_1, i.e. the
     # single count-consistent split is always wrong. It used to be answered (wrongly) without
-    # the exactness test; now the structure or the a-posteriori check refuses it, by name.
+    # the exactness test; now the structure of G̃ splits the rows instead (span groups and
+    # block-Toeplitz alignment, issue 16): each trial gives the true spectrum or a named refusal.
     rng = np.random.default_rng(160)
     reasons: dict[str, int] = {}
+    exact = 0
     for trial in range(12):
         m, p = (1, 2) if trial % 2 else (2, 1)
         n = int(rng.integers(2, 5))
@@ -503,12 +528,18 @@ def test_single_split_sweep_has_no_wrong_exact_answer():
         u_max = 1.0 + np.arange(m, dtype=float)
         y_max = np.concatenate([[1.0], 7.0 + np.arange(p - 1)])  # y_1 shares u_1's width 2
         Gt, es, _ = transformed(model.A, model.B, model.C, N, rng, u_max=u_max, y_max=y_max, instances=1)
-        with pytest.raises(AttackRefused) as exc:
-            exact_spectrum_attack(Gt, es, N=N, n=n)
-        assert exc.value.condition in ("data_reproduced", "time_order", "block_lower_triangular",
-                                       "block_toeplitz_alignment", "rows_separable", "N >= 2n+1")
-        reasons[exc.value.condition] = reasons.get(exc.value.condition, 0) + 1
-    assert sum(reasons.values()) >= 8  # the conditioning filter must leave trials
+        try:
+            res = exact_spectrum_attack(Gt, es, N=N, n=n)
+        except AttackRefused as exc:
+            assert exc.condition in ("data_reproduced", "time_order", "block_lower_triangular",
+                                     "block_toeplitz_alignment", "rows_separable", "N >= 2n+1",
+                                     "order_consistent", "order_identifiable", "span_flag", "alignment_unique")
+            reasons[exc.condition] = reasons.get(exc.condition, 0) + 1
+        else:
+            assert res.diagnostics["separated_by"] == "bound_width+structure:span_flag"
+            assert spectrum_error(np.linalg.eigvals(model.A), res.estimates["eigenvalues"]) < SPEC_TOL
+            exact += 1
+    assert sum(reasons.values()) + exact >= 8  # the conditioning filter must leave trials
 
 
 def test_the_global_sign_follows_a_reference_only_when_it_decides():
@@ -516,21 +547,22 @@ def test_the_global_sign_follows_a_reference_only_when_it_decides():
     an eigenvalue near 0 must not decide by itself (a relative distance would: the case that
     flipped 0.95 ± 0.25j, 0.8 to its negative with the reference {−0.0028, 0.845 ± 0.255j}), and a
     reference equally far from both signs leaves the sign open instead of labelling it resolved."""
-    from mpc_privacy_attack.attacks.exact_spectrum import _realise, resolve_sign
+    from mpc_privacy_attack.attacks.identification import realise, resolve_sign
 
     rng = np.random.default_rng(0)
     A = np.array([[0.8, 0.3], [0.0, 0.5]])
     B, C = rng.standard_normal((2, 1)), rng.standard_normal((1, 2))
     N, split = 6, 1e-8  # split: the relative shift residual Ho–Kalman may leave (exact data here)
+    entry_tol = 1e-13  # rounding bound of these Markov parameters (entries ≲ 1, a few products each)
     markov = np.stack([C @ np.linalg.matrix_power(A, k) @ B for k in range(N)])
-    hk = _realise(markov, 2, split)[0]
+    hk = realise(markov, 2, split, entry_tol)[0]
     eig = np.sort_complex(np.linalg.eigvals(hk.A).astype(np.complex128))
     # a poor reference: one eigenvalue near 0, the other close to 0.8 -> keeps the sign
     out, _, _, resolved = resolve_sign(eig, markov, hk, split, N, [-0.003, 0.75])
     assert resolved and np.allclose(np.sort_complex(out), eig)
     # the same reference for the negated estimate -> flips it back
     neg = markov * ((-1.0) ** np.arange(N))[:, None, None]
-    hk_neg = _realise(neg, 2, split)[0]
+    hk_neg = realise(neg, 2, split, entry_tol)[0]
     eig_neg = np.linalg.eigvals(hk_neg.A).astype(np.complex128)
     out, markov_out, _, resolved = resolve_sign(eig_neg, neg, hk_neg, split, N, [-0.003, 0.75])
     assert resolved and np.allclose(np.sort_complex(out), eig) and np.allclose(markov_out, markov)
@@ -538,3 +570,36 @@ def test_the_global_sign_follows_a_reference_only_when_it_decides():
     assert not resolve_sign(eig, markov, hk, split, N, [0.0, 0.0])[3]
     assert not resolve_sign(eig, markov, hk, split, N, None)[3]
     assert not resolve_sign(eig, markov, hk, split, N, [0.5])[3]  # wrong size
+
+
+def test_order_from_the_rounding_bound_refuses_a_weak_mode():
+    # gap_rank with a rounding bound: values above it are signal; the next one must sit at the
+    # rounding level (bound / band), else weak mode and rounding cannot be told apart (issue 16).
+    from mpc_privacy_attack.attacks.result import gap_rank
+
+    s = np.array([1.0, 1e-3, 1e-14, 1e-15])
+    assert gap_rank(s, noise=1e-8, band=1e3)[0] == 2
+    with pytest.raises(AttackRefused) as exc:
+        gap_rank(np.array([1.0, 1e-3, 5e-9, 1e-15]), noise=1e-8, band=1e3)
+    assert exc.value.condition == "order_identifiable"
+    # the largest-gap rule would have answered 2 here without a word
+    assert gap_rank(np.array([1.0, 1e-3, 5e-9, 1e-15]))[0] in (2, 3)
+
+
+def test_a_given_order_above_the_minimal_one_reports_the_minimal_order():
+    # Issue 16: with n given larger than the minimal order the true split was refused (or a wrong
+    # one accepted); now the minimal order is detected, used and reported.
+    from mpc_privacy_attack.studies.plant_classes import make_plant
+
+    rng = np.random.default_rng(33)
+    for _ in range(3):
+        plant = make_plant("non_minimal", rng)
+        N = 2 * plant.model.n + 2
+        mech = make_mechanism("affine_permuted", plant.model, N, seed=int(rng.integers(2**31)))
+        X = [plant.model.x0, *rng.standard_normal((2, plant.model.n))]
+        es = [mech.instance(k, x).e for k, x in enumerate(X)]
+        res = exact_spectrum_attack(mech.structure().G, es, N=N, n=plant.model.n)
+        assert res.diagnostics["order_detected"] == plant.minimal_order == plant.model.n - 1
+        assert res.diagnostics["order_given"] == plant.model.n
+        assert res.preconditions["minimal_order_detected"]
+        assert spectrum_error(plant.minimal_eigenvalues, res.estimates["eigenvalues"]) < SPEC_TOL

@@ -11,6 +11,7 @@ from mpc_privacy_attack.attacks import (
     markov_error,
     relative_error,
     similarity_residual,
+    unmatched_count,
     zero_error,
 )
 from mpc_privacy_plant.models import load_model
@@ -20,6 +21,15 @@ def test_eig_error_is_permutation_invariant():
     lam = np.array([0.9, 0.5 + 0.1j, 0.5 - 0.1j, -0.3])
     assert eig_error(lam, lam[::-1]) == 0.0
     assert np.isclose(eig_error(lam, lam * 1.01), 0.01)
+
+
+def test_eig_error_counts_missing_and_extra_eigenvalues():
+    # Issue 16: an estimate of the wrong order matched on its common part scored 0 here before.
+    lam = np.array([0.9, 0.5 + 0.1j, 0.5 - 0.1j, -0.3])
+    assert eig_error(lam, lam[:3]) == float("inf")  # one missing
+    assert eig_error(lam, np.append(lam, 0.2)) == float("inf")  # one extra
+    assert eig_error(lam, []) == float("inf") and eig_error([], lam) == float("inf")
+    assert unmatched_count(lam, lam[:3]) == 1 and unmatched_count(lam, lam) == 0
 
 
 def test_similarity_metrics():

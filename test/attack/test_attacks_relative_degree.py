@@ -260,7 +260,8 @@ def test_wrong_order_is_refused_not_labelled_exact(degrees: list[int]) -> None:
     G, es = cloud_view(plant_model(A, B, C, rng), N, 3, seed=4)
     with pytest.raises(AttackRefused) as info:
         exact_spectrum_attack(G, es, N=N, n=n - 1)
-    assert info.value.condition == "data_reproduced"
+    # the Hankel matrix shows n modes (order_consistent), else the check refuses (data_reproduced)
+    assert info.value.condition in ("order_consistent", "data_reproduced")
     check_exact(exact_spectrum_attack(G, es, N=N, n=n), A, degrees)
 
 

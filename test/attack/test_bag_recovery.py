@@ -56,7 +56,7 @@ def test_sigkilled_recorder_leaves_a_readable_prefix(tmp_path):
         # near step 75, so the kill lands mid-session with room to spare.
         summary = run_session(SessionConfig(mechanism="affine_permuted", horizon=50, steps=200, seed=2,
                                             domain_id=TEST_DOMAIN_ID, progress=False, record=False,
-                                            eavesdrop=False), tmp_path / "session")
+                                            eavesdrop=False, single_domain=True), tmp_path / "session")
         assert summary["callback_errors"] == {}
     finally:
         if recorder.poll() is None and not killed.is_set():
@@ -81,7 +81,7 @@ def test_sigkilled_recorder_leaves_a_readable_prefix(tmp_path):
     assert 0 < got["/cloud/qp_instance"] < summary["steps"]
     # What survived is a contiguous prefix of the session, and the attacks still run on it.
     data = read_session(tmp_path / "analysis" / "recovered_bag")
-    steps = [i["instance"] for i in data.instances]
+    steps = [i.index for i in data.instances]
     assert steps == list(range(steps[0], steps[0] + len(steps)))
     assert "exact_spectrum" in report["attacks"]
     for s in Path("/dev/shm").glob("fastrtps_*"):  # shared-memory files of the killed process
@@ -107,7 +107,7 @@ def _in_use(path: Path) -> bool:
 
 def _small_bag(tmp_path: Path) -> Path:
     summary = run_session(SessionConfig(horizon=5, steps=10, seed=1, domain_id=TEST_DOMAIN_ID, progress=False,
-                                        eavesdrop=False), tmp_path / "s")
+                                        eavesdrop=False, single_domain=True), tmp_path / "s")
     assert summary["callback_errors"] == {}
     return tmp_path / "s" / "bag"
 

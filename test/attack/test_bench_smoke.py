@@ -94,6 +94,58 @@ def test_proxy_eavesdropper_and_scaling_keys(tiny_results) -> None:
     assert "Cloud solve" in table and "Growth exponents against N" in table
 
 
+def test_the_markdown_carries_date_machine_and_commit(tiny_results, tmp_path) -> None:
+    """`make bench` writes doc/results/bench.md from bench.json (issue 13): date, machine, commit."""
+    import os
+    import re
+
+    from mpc_privacy_attack.studies import render
+
+    results, out = tiny_results
+    env = results["meta"]["environment"]
+    assert env["cores"] == os.cpu_count() and env["cpu"]
+    assert re.fullmatch(r"[0-9a-f]{40}", env["git_commit"])  # the tests run in the checkout
+    md = tmp_path / "doc" / "bench.md"
+    assert render.main(["bench", str(out), str(md)]) == 0
+    text = md.read_text()
+    assert text.startswith("# mpc-privacy bench")
+    for needle in (f"- date: {env['date']}", env["cpu"], f"{env['cores']} logical cores", env["git_commit"],
+                   "## Cloud solve", "## Random plants", "| N | nv×c | back-end |"):
+        assert needle in text, needle
+    assert text == format_table(results) + "\n"  # rendered from the JSON: the same as the command prints
+    # every table is a well-formed pipe table: all lines of one table have the same number of cells
+    tables, current = [], []
+    for line in [*text.splitlines(), ""]:
+        if line.startswith("|"):
+            current.append(line.count("|"))
+        elif current:
+            tables.append(current)
+            current = []
+    assert tables and all(len(set(t)) == 1 for t in tables)
+
+
+def test_a_section_module_plugs_in_without_editing_the_runner(tmp_path, monkeypatch) -> None:
+    """A module of the bench package with a SECTION is found, run, stored and tabled (bench-sections.md)."""
+    import mpc_privacy_attack.studies.bench as package
+    from mpc_privacy_attack.studies.bench import sections
+
+    (tmp_path / "zz_probe.py").write_text(
+        "from mpc_privacy_attack.studies.bench.section import Section, md_table\n"
+        "def run(ctx):\n"
+        "    return {'zz_probe': {'quick': ctx.quick, 'n': len(ctx.backends)}, 'scaling': {'zz': {'x': 1.0}}}\n"
+        "def table(results):\n"
+        "    return md_table(['quick', 'n'], [[results['zz_probe']['quick'], results['zz_probe']['n']]])\n"
+        "SECTION = Section(name='zz_probe', title='Probe section', run=run, table=table, order=99, default=False)\n")
+    monkeypatch.setattr(package, "__path__", [*package.__path__, str(tmp_path)])
+    assert list(sections())[-1] == "zz_probe"
+    assert "zz_probe" not in [s.name for s in sections().values() if s.default]
+    results = run_bench(tmp_path / "b.json", config=replace(TINY, sections=("zz_probe",)), log=lambda _msg: None)
+    assert results["errors"] == {} and results["meta"]["sections"] == ["zz_probe"]
+    assert results["zz_probe"] == {"quick": True, "n": len(results["meta"]["backends"])}
+    assert results["scaling"]["zz"] == {"x": 1.0}
+    assert "## Probe section" in format_table(results) and "cloud" not in results
+
+
 def test_growth_exponent_recovers_a_power_law() -> None:
     sizes = [5, 20, 50, 100]
     assert growth_exponent(sizes, [3.0 * s**1.7 for s in sizes]) == pytest.approx(1.7, rel=1e-12)

@@ -3,8 +3,7 @@ stream, keys that share an epoch number, refusals that are recorded, and Theorem
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -12,6 +11,7 @@ from test_attacks_support import AffinePermutedController, random_invertible
 
 from mpc_privacy_attack.attacks import Theorem6Stream, eig_error
 from mpc_privacy_attack.eavesdropper_core import GAP_PATIENCE, EavesdropperCore, Estimate, Refusal, key_identity
+from mpc_privacy_cloud.protocol import AnswerStatus, CloudAnswer, QPInstance, QPStructure
 from mpc_privacy_plant.closed_loop import run_closed_loop
 from mpc_privacy_plant.models import PlantModel, load_model
 
@@ -27,14 +27,14 @@ def model() -> PlantModel:
 class KeyStream:
     """What the cloud saw under one key (R, r, P) of affine_permuted: structure, instances, answers."""
 
-    structure: dict[str, Any]
-    instances: list[dict[str, Any]]
-    solutions: list[dict[str, Any]]
+    structure: QPStructure
+    instances: list[QPInstance]
+    solutions: list[CloudAnswer]
 
 
 def _key_stream(model: PlantModel, K: int, seed: int, *, key_id: int = 0, epoch: int = 0,
                 first_index: int = 0) -> KeyStream:
-    """``K`` closed-loop steps under a fresh random key, as cloud_view's dicts (key entries in ±1e3)."""
+    """``K`` closed-loop steps under a fresh random key, as the protocol's objects (key entries in ±1e3)."""
     rng = np.random.default_rng(seed)
     d = model.dense(N)
     Nm = N * model.m
@@ -42,12 +42,11 @@ def _key_stream(model: PlantModel, K: int, seed: int, *, key_id: int = 0, epoch:
                                     rng.uniform(-1e3, 1e3, Nm), rng.permutation(d.G.shape[0]))
     run_closed_loop(model, N, K, controller=ctrl)
     assert all(ctrl.ok)
-    structure = {"epoch": epoch, "key_id": key_id, "mechanism": "affine_permuted", "horizon": N, "H": ctrl.Ht,
-                 "G": ctrl.Gt, "F": np.zeros((0, 0)), "O": np.zeros((0, 0)), "W": np.zeros(0)}
-    instances = [{"instance": first_index + i, "epoch": epoch, "key_id": key_id, "f": f, "e": e, "x0": np.zeros(0)}
+    structure = QPStructure(mechanism="affine_permuted", epoch=epoch, horizon=N, H=ctrl.Ht, G=ctrl.Gt, key_id=key_id)
+    instances = [QPInstance(index=first_index + i, epoch=epoch, key_id=key_id, f=f, e=e)
                  for i, (f, e) in enumerate(zip(ctrl.f, ctrl.e))]
-    solutions = [{"instance": first_index + i, "epoch": epoch, "key_id": key_id, "zeta": z, "status": 0,
-                  "solve_time": 0.0} for i, z in enumerate(ctrl.z)]
+    solutions = [CloudAnswer(instance=first_index + i, key_epoch=epoch, key_id=key_id, zeta=z,
+                             status=AnswerStatus.SOLVED) for i, z in enumerate(ctrl.z)]
     return KeyStream(structure, instances, solutions)
 
 
@@ -82,8 +81,8 @@ def test_a_gap_keeps_the_collected_columns_and_estimates_resume(model):
     answer = s.solutions[39]
     after: list[Estimate] = []
     for k in range(70, 70 + 3 * GAP_PATIENCE):
-        after += core.on_instance({**rest, "instance": k})
-        after += core.on_solution({**answer, "instance": k})
+        after += core.on_instance(replace(rest, index=k))
+        after += core.on_solution(replace(answer, instance=k))
     refusals = core.take_refusals()
     assert not [r for r in refusals if "< 0" in r.reason or "rank -" in r.reason], refusals
     resumed = _t6(after)
@@ -107,7 +106,7 @@ def test_a_gap_followed_by_a_moving_plant_still_estimates_the_spectrum(model):
     ref = Theorem6Stream()
     for chain in (range(30), range(50, 120)):
         for i in chain:
-            ref.update(s.instances[i]["f"], s.solutions[i]["zeta"])
+            ref.update(s.instances[i].f, s.solutions[i].zeta)
         ref.break_chain()
     assert np.array_equal(after[-1].eigenvalues, ref.estimate().estimates["eigenvalues"])
     # Section 6 claims an approximate spectrum; measured ≈ 5 % for N = 5 (see test_attacks_theorem6).
@@ -137,18 +136,19 @@ def test_two_keys_with_the_same_epoch_are_never_mixed(model):
     core = EavesdropperCore()
     first, _ = _feed(core, a)
     second, refused = _feed(core, b)
-    assert {e.key_id for e in first} == {a.structure["key_id"]}
-    assert {e.key_id for e in second} == {b.structure["key_id"]}
+    assert {e.key_id for e in first} == {a.structure.key_id}
+    assert {e.key_id for e in second} == {b.structure.key_id}
     # key b gets its own exact-spectrum attempt (refused here: N = 5 < 2n + 1) and its own
     # Theorem 6 stream, counted from 1
-    assert any(r.attack == "exact_spectrum" and r.key_id == b.structure["key_id"] for r in refused)
+    assert any(r.attack == "exact_spectrum" and r.key_id == b.structure.key_id for r in refused)
     t6 = _t6(second)
     assert t6 and t6[-1].instances_used == 40
     alone = EavesdropperCore()
     only_b, _ = _feed(alone, b)
     assert np.array_equal(_t6(only_b)[-1].eigenvalues, t6[-1].eigenvalues)
     # without key_id (older bags) the epoch is the identity, as before
-    assert key_identity({"epoch": 3}) == key_identity({"epoch": 3, "key_id": 0}) == ("epoch", 3)
+    assert key_identity(QPInstance(index=0, epoch=3)) == key_identity(replace(a.structure, epoch=3, key_id=0)) \
+        == key_identity(CloudAnswer(instance=0, key_epoch=3, status=AnswerStatus.SOLVED)) == ("epoch", 3)
 
 
 def test_late_traffic_of_a_forgotten_key_is_dropped_not_orphaned(model):
@@ -196,8 +196,7 @@ def test_dense_full_runs_theorem2_live(model):
 
     N_full = 6  # Theorem 2 needs N > n = 4
     st = make_mechanism("dense_full", model, N_full, seed=1).structure()
-    view = {"epoch": st.epoch, "key_id": 9, "mechanism": st.mechanism, "horizon": N_full, "H": st.H, "G": st.G,
-            "F": st.F, "O": st.O, "W": st.W}
+    view = replace(st, key_id=9)
     for n in (None, model.n):  # with or without the side knowledge n
         core = EavesdropperCore(n=n)
         out = core.on_structure(view)
@@ -217,7 +216,7 @@ def test_two_handshakes_with_the_same_epoch_are_both_attacked(model):
     for seed, key_id in ((1, 11), (2, 22)):
         hs = make_mechanism("separate", model, N, seed=seed).handshake()
         assert hs.epoch == 0
-        view = {"epoch": hs.epoch, "key_id": key_id, "mechanism": hs.mechanism, "horizon": N, "handshake": hs}
+        view = replace(hs, key_id=key_id)
         out += core.on_handshake(view)
         assert core.on_handshake(view) == []  # the same key again (latched, re-delivered): once
     assert [(e.attack, e.key_id) for e in out] == [("theorem1", 11), ("theorem1", 22)]
@@ -232,8 +231,8 @@ def test_messages_without_key_id_go_to_the_newest_key_of_their_epoch(model):
     core.on_structure(s.structure)
     out: list[Estimate] = []
     for inst, sol in zip(s.instances, s.solutions):
-        out += core.on_instance({**inst, "key_id": 0})
-        out += core.on_solution({**sol, "key_id": 0})
+        out += core.on_instance(replace(inst, key_id=0))
+        out += core.on_solution(replace(sol, key_id=0))
     assert _t6(out) and _t6(out)[-1].instances_used == 20 and _t6(out)[-1].key_id == 55
 
 
@@ -249,3 +248,45 @@ def test_an_exact_spectrum_estimate_carries_its_verification(model):
     assert all(e.verification_residual <= e.residuals["verification_bound"] for e in exact)
     t6 = _t6(estimates)
     assert t6 and not any(e.verified for e in t6) and all(np.isnan(e.verification_residual) for e in t6)
+
+
+def test_a_one_instance_answer_is_confirmed_by_the_next_instance(model):
+    """Issue 16: the exact answer of the first instance is checked against every later instance of
+    the key (its input rows' bounds must not vary); the first agreement republishes it with
+    instances_confirmed = 1 and the check residual (≤ 1: within the rounding bound of ẽ)."""
+    core = EavesdropperCore(n=model.n)
+    estimates, _ = _feed(core, _key_stream(model, 4, seed=7, key_id=9))
+    exact = [e for e in estimates if e.attack == "exact_spectrum"]
+    assert len(exact) == 2, core.refusals
+    assert exact[0].instances_used == 1 and exact[0].residuals["instances_confirmed"] == 0
+    assert exact[1].residuals["instances_confirmed"] == 1
+    assert 0.0 <= exact[1].residuals["instance_check_residual"] <= 1.0
+    assert eig_error(np.linalg.eigvals(model.A), exact[1].eigenvalues) < 1e-8 or \
+        eig_error(np.linalg.eigvals(model.A), -exact[1].eigenvalues) < 1e-8
+    # instances 3 and 4 agree too: counted, not republished
+    assert core.latest["exact_spectrum"] is exact[1]
+
+
+def test_a_contradicted_answer_is_withdrawn_and_revisited(model, monkeypatch):
+    """An answer whose split a later instance contradicts (an "input" row whose bound varies) is
+    not kept for the epoch: the attack runs again on more instances and its answer replaces it."""
+    from mpc_privacy_attack.attacks.exact_spectrum import exact_spectrum_attack
+
+    def wrong_on_one_instance(G, es, **kw):
+        res = exact_spectrum_attack(G, es, **kw)
+        if len(es) == 1:  # what a wrong split verified on one instance would look like
+            res.estimates["input_rows"] = np.arange(G.shape[0])  # output rows too: their bounds vary
+            res.estimates["eigenvalues"] = np.array([0.0, 0.0, 0.841, 0.974], dtype=complex)
+        return res
+
+    monkeypatch.setattr(EavesdropperCore, "_exact_attack", staticmethod(lambda mechanism: wrong_on_one_instance))
+    core = EavesdropperCore(n=model.n)
+    estimates, _ = _feed(core, _key_stream(model, 3, seed=8, key_id=11))
+    exact = [e for e in estimates if e.attack == "exact_spectrum"]
+    # 1: the wrong answer; 2: revised on instances 1 and 2; then instance 3 confirms the revision
+    assert [e.instances_used for e in exact] == [1, 2, 2]
+    assert exact[1].residuals["revised_after_contradiction"] == 1
+    assert exact[1].residuals["instances_confirmed"] == 0 and exact[2].residuals["instances_confirmed"] == 1
+    lam = np.linalg.eigvals(model.A)
+    assert min(eig_error(lam, exact[1].eigenvalues), eig_error(lam, -exact[1].eigenvalues)) < 1e-8
+    assert core.latest["exact_spectrum"] is exact[-1]

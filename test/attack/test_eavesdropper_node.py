@@ -66,9 +66,9 @@ def test_eavesdropper_node_publishes_after_a_gap_and_publishes_refusals(ros_cont
 
     def send(i: int, index: int) -> None:
         inst, sol = s.instances[i], s.solutions[i]
-        pub_i.publish(QPInstance(instance=index, key_epoch=0, key_id=key_id, f=inst["f"].tolist(),
-                                 e=inst["e"].tolist(), x0=[]))
-        pub_z.publish(QPSolution(instance=index, key_epoch=0, key_id=key_id, zeta=sol["zeta"].tolist(),
+        pub_i.publish(QPInstance(instance=index, key_epoch=0, key_id=key_id, f=inst.f.tolist(),
+                                 e=inst.e.tolist(), x0=[]))
+        pub_z.publish(QPSolution(instance=index, key_epoch=0, key_id=key_id, zeta=sol.zeta.tolist(),
                                  status=QPSolution.STATUS_SOLVED))
         count = len(received)
         spin_until(executor, lambda: len(received) > count, timeout=0.5)
@@ -77,9 +77,9 @@ def test_eavesdropper_node_publishes_after_a_gap_and_publishes_refusals(ros_cont
         assert spin_until(executor, lambda: all(p.get_subscription_count() >= 1 for p in (pub_s, pub_i, pub_z))
                           and src.count_publishers(topics.ATTACK_ESTIMATE) >= 1, timeout=10.0)
         st = s.structure
-        pub_s.publish(QPStructure(key_epoch=0, key_id=key_id, mechanism=st["mechanism"], horizon=N,
-                                  n_vars=st["H"].shape[0], n_constraints=st["G"].shape[0],
-                                  h=matrix_to_msg(st["H"]), g=matrix_to_msg(st["G"]), f=matrix_to_msg(None),
+        pub_s.publish(QPStructure(key_epoch=0, key_id=key_id, mechanism=st.mechanism, horizon=N,
+                                  n_vars=st.n_variables, n_constraints=st.n_constraints,
+                                  h=matrix_to_msg(st.H), g=matrix_to_msg(st.G), f=matrix_to_msg(None),
                                   o=matrix_to_msg(None), w=[]))
         assert spin_until(executor, lambda: spy.core._epochs, timeout=5.0)
         for i in range(30):

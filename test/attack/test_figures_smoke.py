@@ -156,3 +156,12 @@ def test_run_figures_quick(tmp_path: Path) -> None:
     assert max(fig2["eps_A_exact"][1:]) < 1e-8
     assert len(stored["fig3"]["zeros"]) == 4
     assert stored["fig4"]["paper_spec_A"] == [0.968, 0.978, 0.950, 0.964]
+
+    # `make figures` writes doc/results/figures.md from figures.json (issue 13): date, machine, commit
+    from mpc_privacy_attack.studies.figures import format_markdown
+
+    text = format_markdown(stored)
+    env = stored["environment"]
+    for needle in (f"- date: {env['date']}", f"{env['cores']} logical cores", str(env["git_commit"]), "make figures",
+                   *(f"e{N} = {v:.3f}" for N, v in stored["fig1"]["rmse"].items()), FILES["fig1"]):
+        assert needle in text, needle

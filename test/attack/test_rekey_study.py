@@ -20,8 +20,10 @@ from mpc_privacy_attack.studies.rekey import (
     RekeyStudyError,
     format_table,
     main,
+    rekey_study,
     run_rekey_study,
 )
+from mpc_privacy_plant.models import load_model
 
 PERIODS = (1, 5)
 #: The proxy's KKT polish returns the certified optimum of the plain problem, so the recovered
@@ -106,8 +108,41 @@ def test_table_and_main(study: dict[str, Any], tmp_path, capsys) -> None:
     assert json.loads(out.read_text())["config"]["periods"] == [1, 5]
 
 
+def test_the_result_file_carries_date_machine_and_commit(study: dict[str, Any], tmp_path) -> None:
+    """`make rekey-study` writes doc/results/rekey-study.md (issue 13): header, then the table."""
+    from mpc_privacy_attack.studies import render
+
+    machine = study["environment"]["machine"]
+    assert machine["cores"] and machine["cpu"] and machine["date"]
+    stored = tmp_path / "rekey.json"
+    stored.write_text(json.dumps(study))
+    md = tmp_path / "rekey-study.md"
+    assert render.main(["rekey-study", str(stored), str(md)]) == 0
+    text = md.read_text()
+    assert text.startswith("# Rekey study")
+    for needle in (f"- date: {machine['date']}", f"{machine['cores']} logical cores", str(machine["git_commit"]),
+                   "make rekey-study"):
+        assert needle in text, needle
+    assert format_table(study) in text
+
+
 @pytest.mark.parametrize("kwargs", [{"periods": ()}, {"periods": (0,)}, {"periods": (2, 2)},
                                     {"horizons": ()}, {"steps": 2}])
 def test_bad_parameters_are_refused(kwargs: dict[str, Any]) -> None:
     with pytest.raises(RekeyStudyError):
         run_rekey_study(**kwargs)
+
+
+def test_rekey_study_with_the_proxy_mechanism() -> None:
+    # Moved here from test_attacks_exact_spectrum.py (issue 13: the experiment lives in the rekey
+    # study and runs through the in-process pipeline). The proxy's own affine_permuted mechanism
+    # ("paper" keys): a fresh key per instance leaves one instance per epoch, and the tank's bound
+    # widths (u: 2, y: 4) break every one of them. 1e-8: the attack is exact up to rounding
+    # (observed ~1e-12 on the tank's well separated spectrum), as BROKEN_TOL.
+    rows = rekey_study(load_model(), 8, periods=(1, 2), steps=6, seed=3)
+    by_period = {row["period"]: row for row in rows}
+    assert by_period[1]["epochs"] == 6
+    assert by_period[1]["broken"] == 6 and by_period[1]["refusals"] == {}
+    assert by_period[1]["max_eig_rel_error"] < 1e-8
+    assert by_period[2]["epochs"] == 3 and by_period[2]["broken"] == 3
+    assert by_period[2]["max_eig_rel_error"] < 1e-8

@@ -287,7 +287,7 @@ def test_two_sessions_started_at_once_without_a_domain_never_meet(tmp_path: Path
         s = summaries[name]
         assert s["steps"] == 40 and s["fallbacks"] == 0 and s["faults"]["cloud_rejected_messages"] == 0
         assert s["callback_errors"] == {}
-        sizes = _bag_sizes(tmp_path / name / "bag")
+        sizes = _bag_sizes(tmp_path / name / "bag" / "cloud")
         assert {n for _, n in sizes["structure"]} == {N * m}, sizes["structure"]
         assert {n for _, n in sizes["instance"]} == {N * m}
         keys[name] = {k for k, _ in sizes["structure"] | sizes["instance"]}

@@ -8,6 +8,7 @@ import scipy.linalg as sla
 from conftest import TEST_DOMAIN_ID
 from qp_helpers import qp_with_known_kkt, random_spd
 
+from mpc_privacy_cloud.protocol import AnswerStatus, CloudAnswer
 from mpc_privacy_cloud.qp import (
     QP_BACKENDS,
     ClarabelQPSolver,
@@ -234,7 +235,7 @@ def test_cloud_service_daqp_answers_and_names_its_backend(model) -> None:
     # Both map back to the same plain optimiser (Clarabel to its ~1e-2 unpolished accuracy on H̃).
     assert relative_error(mech.recover(0, a.zeta).z_raw, mech.recover(0, c.zeta).z_raw) < 5e-2
     bad = daqp_cloud.solve(1, s.epoch, np.full(s.H.shape[0], np.nan), inst.e)
-    assert bad.status is QPStatus.INVALID_INPUT and bad.solver == "daqp"
+    assert bad.status is AnswerStatus.INVALID_INPUT and bad.solver == "daqp"
     with pytest.raises(ValueError, match="unknown QP back-end"):
         CloudService(backend="osqp")
 
@@ -255,10 +256,9 @@ def test_cloud_service_falls_back_to_clarabel_on_a_singular_hessian() -> None:
 
 
 def test_solution_message_carries_the_backend() -> None:
-    from mpc_privacy_cloud.cloud_node import answer_to_msg
-    from mpc_privacy_cloud.service import CloudAnswer
+    from mpc_privacy_cloud.ros.msg_convert import answer_to_msg
 
-    msg = answer_to_msg(CloudAnswer(1, 0, QPStatus.SOLVED, zeta=np.zeros(2), solver="daqp"))
+    msg = answer_to_msg(CloudAnswer(1, 0, AnswerStatus.SOLVED, zeta=np.zeros(2), solver="daqp"))
     assert msg.solver == "daqp"
 
 

@@ -111,13 +111,13 @@ def test_the_identifier_travels_in_every_message(model):
     dense = ProxyCore(model, 5, "affine_permuted", seed=1)
     structure, instance = dense.request(0, X)
     structure = structure or dense.current_structure()
-    s_msg, i_msg = structure_to_msg(structure, 5), instance_to_msg(instance)
+    s_msg, i_msg = structure_to_msg(structure), instance_to_msg(instance)
     assert s_msg.key_id == i_msg.key_id == dense.key_id
     back = structure_from_msg(s_msg)
     assert back.key_id == dense.key_id and np.array_equal(back.H, structure.H)
     assert instance_from_msg(i_msg).key_id == dense.key_id
     cloud = CloudService()
-    cloud.set_structure(back.key_epoch, back.H, back.G, key_id=back.key_id)
+    cloud.adopt(back)
     answer = _solve(cloud, instance)
     assert answer.ok and answer.key_id == dense.key_id
     assert answer_to_msg(answer).key_id == dense.key_id
@@ -125,8 +125,8 @@ def test_the_identifier_travels_in_every_message(model):
     separate = ProxyCore(model, 5, "separate", seed=1)
     hs, inst = separate.request(0, X)
     hs = hs or separate.current_structure()
-    hs_back, horizon = handshake_from_msg(handshake_to_msg(hs, 5))
-    assert hs_back.key_id == hs.key_id == separate.key_id and horizon == 5
+    hs_back = handshake_from_msg(handshake_to_msg(hs))
+    assert hs_back.key_id == hs.key_id == separate.key_id and hs_back.horizon == 5
     assert instance_to_msg(inst).key_id == separate.key_id
 
 
@@ -328,7 +328,7 @@ def test_one_cloud_node_answers_two_proxies_with_colliding_instance_numbers(ros_
         assert spin_until(executor, lambda: pub_i.get_subscription_count() >= 1
                           and all(p.get_subscription_count() >= 1 for p in pub_s.values()))
         for N, proxy in proxies.items():
-            pub_s[N].publish(structure_to_msg(proxy.current_structure(), N))
+            pub_s[N].publish(structure_to_msg(proxy.current_structure()))
         assert spin_until(executor, lambda: len(cloud.service.held_keys) == 2)
         for k in range(4):
             for proxy in proxies.values():
@@ -376,7 +376,7 @@ _RUNNER = textwrap.dedent('''
     # loaded test machine is not counted as a fallback; the other session's answers never wait.
     config = SessionConfig(mechanism="affine_permuted", horizon=int(horizon), steps=int(steps), seed=int(seed),
                            domain_id=int(domain), progress=False, record=False, eavesdrop=False,
-                           solution_timeout=5.0)
+                           solution_timeout=5.0, single_domain=True)  # both sessions on one domain: the old layout
     summary = run_session(config, out, observer=keep)
     Path(out, "result.json").write_text(json.dumps({"summary": summary, **seen}))
 ''')

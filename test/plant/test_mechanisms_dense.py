@@ -20,6 +20,7 @@ import pytest
 from mechanism_helpers import CertifiedPlain
 from scipy.optimize import nnls
 
+from mpc_privacy_cloud.protocol import cloud_qp_data
 from mpc_privacy_cloud.qp import ClarabelQPSolver, solve_qp
 from mpc_privacy_plant.closed_loop import ControlStep, run_closed_loop
 from mpc_privacy_plant.mechanisms import (
@@ -29,7 +30,6 @@ from mpc_privacy_plant.mechanisms import (
     KKTPolisher,
     MechanismError,
     UnknownInstanceError,
-    cloud_qp_data,
     make_mechanism,
     relative_error,
 )

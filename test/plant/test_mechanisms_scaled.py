@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from mechanism_helpers import CertifiedPlain
 
+from mpc_privacy_cloud.protocol import cloud_qp_data
 from mpc_privacy_cloud.qp import ClarabelQPSolver, solve_qp
 from mpc_privacy_plant.closed_loop import ControlStep, run_closed_loop
-from mpc_privacy_plant.mechanisms import KKTPolisher, cloud_qp_data, make_mechanism, relative_error
+from mpc_privacy_plant.mechanisms import KKTPolisher, make_mechanism, relative_error
 from mpc_privacy_plant.models import load_model
 
 MODEL = load_model()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mpc_privacy_cloud.qp import QPStatus
+from mpc_privacy_cloud.protocol import AnswerStatus
 from mpc_privacy_cloud.service import CloudService, StructureError
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.plant_sim import PlantSimulator
@@ -22,7 +22,7 @@ def test_unbounded_qp_is_reported_not_solved():
     service = CloudService()
     service.set_structure(0, np.diag([1.0, 0.0]), np.zeros((0, 2)))  # PSD, flat along e2
     answer = service.solve(1, 0, np.array([0.0, 1.0]), np.zeros(0))
-    assert answer.status is QPStatus.DUAL_INFEASIBLE and answer.zeta.size == 0
+    assert answer.status is AnswerStatus.DUAL_INFEASIBLE and answer.zeta.size == 0
 
 
 def test_structure_with_nan_or_wrong_shapes_is_refused():
@@ -83,10 +83,10 @@ def test_cloud_instance_of_a_stale_epoch_is_refused(model):
     s1, i1 = proxy.request(1, x)
     assert s1 is not None and s1.epoch != s0.epoch
     answer = cloud.solve(1, i1.epoch, i1.f, i1.e)  # the cloud still has epoch 0
-    assert answer.status == "no_structure"
+    assert answer.status is AnswerStatus.NO_STRUCTURE
     cloud.set_structure(s1.epoch, s1.H, s1.G)
     stale = cloud.solve(0, i0.epoch, i0.f, i0.e)  # an instance of the old epoch, late
-    assert stale.status == "no_structure"
+    assert stale.status is AnswerStatus.NO_STRUCTURE
 
 
 def test_plant_never_applies_nan_or_out_of_bounds(model):

@@ -8,6 +8,7 @@ from conftest import TEST_DOMAIN_ID
 
 from mpc_privacy_attack.bag import read_session
 from mpc_privacy_attack.system.session import SessionConfig, run_session
+from mpc_privacy_cloud.protocol import AnswerStatus
 from mpc_privacy_cloud.ros import topics
 from mpc_privacy_plant.models import load_model
 
@@ -72,5 +73,5 @@ def test_a_solver_over_its_time_budget_only_causes_fallbacks(tmp_path):
     assert summary["steps"] == 20
     assert summary["fallbacks"] == 20
     assert summary["plant_holds"] == 0
-    assert all(s["status"] == 5 for s in data.solutions)  # QPSolution.STATUS_MAX_TIME
+    assert all(s.status is AnswerStatus.MAX_TIME for s in data.solutions)
     _inputs_inside_bounds(data, model)

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mpc_privacy_cloud.qp import QPStatus
+from mpc_privacy_cloud.protocol import AnswerStatus, CloudAnswer, QPInstance, QPStructure
 from mpc_privacy_cloud.ros.msg_convert import MessageError, matrix_from_msg, vector_from_msg
 from mpc_privacy_cloud.service import CloudService, StructureError
 from mpc_privacy_plant.models import load_model
@@ -125,7 +125,7 @@ def test_plant_applies_only_admissible_inputs(model, u):
 
 
 @FUZZ
-@given(st.integers(0, 3), vectors, vectors, vectors, st.integers(0, 9))
+@given(st.integers(0, 3), vectors, vectors, vectors, st.sampled_from(list(AnswerStatus)))
 def test_eavesdropper_core_survives_garbage(epoch, f, e, zeta, status):
     from mpc_privacy_attack.eavesdropper_core import EavesdropperCore
 
@@ -133,14 +133,11 @@ def test_eavesdropper_core_survives_garbage(epoch, f, e, zeta, status):
     if not core._epochs:
         rng = np.random.default_rng(0)
         M = rng.normal(size=(10, 10))
-        core.on_structure({"epoch": 0, "mechanism": "affine_permuted", "horizon": 5, "H": M @ M.T,
-                           "G": rng.normal(size=(40, 10)), "F": np.zeros((0, 0)), "O": np.zeros((0, 0)),
-                           "W": np.zeros(0)})
+        core.on_structure(QPStructure(mechanism="affine_permuted", epoch=0, horizon=5, H=M @ M.T,
+                                      G=rng.normal(size=(40, 10))))
     k = len(f) + 100 * epoch
-    out = core.on_instance({"instance": k, "epoch": epoch, "f": np.asarray(f), "e": np.asarray(e),
-                            "x0": np.zeros(0)})
-    out += core.on_solution({"instance": k, "epoch": epoch, "zeta": np.asarray(zeta), "status": status,
-                             "solve_time": 0.0})
+    out = core.on_instance(QPInstance(index=k, epoch=epoch, f=np.asarray(f), e=np.asarray(e)))
+    out += core.on_solution(CloudAnswer(instance=k, key_epoch=epoch, zeta=np.asarray(zeta), status=status))
     for est in out:
         assert np.all(np.isfinite(est.eigenvalues))
 
@@ -152,13 +149,13 @@ def test_status_of_a_rejected_instance_names_the_problem():
     service = CloudService()
     service.set_structure(0, np.eye(2), np.vstack([np.eye(2), -np.eye(2)]))
     bad = service.solve(1, 0, np.array([np.nan, 0.0]), np.ones(4))
-    assert bad.status is QPStatus.INVALID_INPUT and "NaN" in bad.message
+    assert bad.status is AnswerStatus.INVALID_INPUT and "NaN" in bad.message
     short = service.solve(2, 0, np.zeros(2), np.ones(3))
-    assert short.status is QPStatus.INVALID_INPUT and "entries" in short.message
+    assert short.status is AnswerStatus.INVALID_INPUT and "entries" in short.message
     infeasible = service.solve(3, 0, np.zeros(2), np.array([-1.0, -1.0, -1.0, -1.0]))
-    assert infeasible.status is QPStatus.PRIMAL_INFEASIBLE
+    assert infeasible.status is AnswerStatus.PRIMAL_INFEASIBLE
     stale = service.solve(4, 9, np.zeros(2), np.ones(4))
-    assert stale.status == "no_structure" and "epoch 9" in stale.message
+    assert stale.status is AnswerStatus.NO_STRUCTURE and "epoch 9" in stale.message
     with pytest.raises(StructureError, match="symmetric"):
         service.set_structure(1, np.array([[1.0, 2.0], [0.0, 1.0]]), np.zeros((0, 2)))
     with pytest.raises(StructureError, match="semidefinite"):

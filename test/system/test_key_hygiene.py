@@ -78,7 +78,7 @@ def test_no_key_material_leaves_the_proxy(tmp_path, capfd):
     # that nothing *else* carries key material, so the published G̃ arrays are cut out first.
     from mpc_privacy_attack.bag import read_session
 
-    published = [s["G"].astype("<f8").tobytes() for s in read_session(tmp_path / "s" / "bag").structures]
+    published = [s.G.astype("<f8").tobytes() for s in read_session(tmp_path / "s" / "bag").structures]
     assert len(published) == 3
     binary_blobs = []
     for p in files:

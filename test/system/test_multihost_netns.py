@@ -1,4 +1,16 @@
-"""The cloud on another host (issue 7): plant and proxy in one network namespace, cloud in another.
+"""The cloud on another host (issue 7): plant and proxy in one network namespace, cloud in another;
+and (issue 14) the plant domain never reaches the cloud's host.
+
+Issue 14: the session runs the plant side on the plant domain (``--domain-id``) and the cloud side
+on the cloud domain (``--cloud-domain-id``); the cloud in namespace B joins the cloud domain.
+:func:`test_the_plant_domain_is_unreachable_from_the_cloud_namespace` runs a whole session in
+namespace A (everything on loopback: the plant host) while participants in namespace B, on the
+plant domain's id, the cloud domain's id and domain 0, each with A's address as static peer, try
+to discover and read it, and a raw capture (AF_PACKET) on A's end of the veth counts the RTPS
+packets A sends per domain. A control run of the same session without the plant side's
+loopback-only Fast DDS profile (:func:`mpc_privacy_cloud.ros.domains.loopback_profile`) shows the
+probe sees a leak when there is one (``LOCALHOST`` alone does not stop it). B's processes get a
+/dev/shm of their own (a mount namespace), as a second host would have.
 
 Two network namespaces of this test's own are joined by a veth pair (10.213.0.1/24 ↔ 10.213.0.2/24)
 with latency and loss on both ends. DDS discovery is confined to
@@ -57,8 +69,28 @@ ADDR_A, ADDR_B = "10.213.0.1", "10.213.0.2"
 LOSS_PERCENT = 5
 DELAY_MS = 5
 STEPS = 60
-# The test process's own domain (conftest: picked free on this host and claimed for the run).
+
+
+def _cloud_domain() -> int:
+    """The cloud domain: ``MPC_PRIVACY_TEST_DOMAIN_2`` if set, else a free domain other than the plant's,
+    claimed (``flock``) for this process's life like the test domain itself.
+
+    Not ``TEST_DOMAIN_ID + 1``: nobody claims that one, so another pytest process or xdist worker of this
+    host may pick it as its own domain, and the namespaces share the host's /dev/shm (Fast DDS picks
+    participant ids and shared-memory ports host-wide, per domain).
+    """
+    pinned = os.environ.get("MPC_PRIVACY_TEST_DOMAIN_2", "").strip()
+    if pinned:
+        return int(pinned)
+    from mpc_privacy_cloud.ros.domains import candidate_domains, pick_free_domain
+
+    return pick_free_domain([d for d in candidate_domains() if d != TEST_DOMAIN_ID])
+
+
+# The test process's own domain (conftest: picked free on this host and claimed for the run): the plant
+# domain; the cloud domain another free one claimed for the run (issue 14: plant and cloud sides on two domains).
 DOMAIN_ID = TEST_DOMAIN_ID
+CLOUD_DOMAIN_ID = _cloud_domain()
 _serial = itertools.count()
 
 # Classic BPF, run as a direct-action tc classifier: A = a random u32 (SKF_AD_OFF + SKF_AD_RANDOM);
@@ -284,12 +316,38 @@ def _executables() -> tuple[Path, Path]:
     return cloud, cli
 
 
-def _ros_env(peer: str) -> dict[str, str]:
-    """Discovery on this namespace's loopback plus the peer across the link (Jazzy: LOCALHOST + static peers)."""
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+#: Fast DDS reads its XML profiles from the file these name (once per process, for every participant).
+PROFILE_ENV_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+def _ros_env(peer: str, domain: int = DOMAIN_ID) -> dict[str, str]:
+    """Discovery on this namespace's loopback plus the peer across the link (Jazzy: LOCALHOST + static peers).
+
+    Fast DDS's own transports: no profiles file, whatever this test process's environment names. An
+    in-process ``run_session`` of an earlier test of the same pytest process (``make test``: an xdist
+    worker runs many) sets ``FASTRTPS_DEFAULT_PROFILES_FILE`` to the loopback-only profile
+    (:func:`mpc_privacy_cloud.ros.domains.confine_transport` on ``os.environ``); inherited here it binds
+    the cloud, the spies and the session's cloud side to 127.0.0.1, and nothing crosses the link (the
+    session: "DDS discovery incomplete ... /cloud/qp_solution"; the control spy: no plant node).
+    """
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                ROS_STATIC_PEERS=peer)
-    env.pop("ROS_LOCALHOST_ONLY", None)
+    for var in ("ROS_LOCALHOST_ONLY", *PROFILE_ENV_VARS):
+        env.pop(var, None)
     return env
+
+
+def test_ros_env_drops_an_inherited_profiles_file(monkeypatch) -> None:
+    """The processes across the link never inherit the test process's Fast DDS profiles file."""
+    for var in PROFILE_ENV_VARS:
+        monkeypatch.setenv(var, "/tmp/mpc-privacy-fastdds/loopback.xml")
+    monkeypatch.setenv("ROS_LOCALHOST_ONLY", "1")
+    env = _ros_env(ADDR_A, CLOUD_DOMAIN_ID)
+    assert not set(PROFILE_ENV_VARS) & env.keys(), env
+    assert "ROS_LOCALHOST_ONLY" not in env
+    assert (env["ROS_DOMAIN_ID"], env["ROS_STATIC_PEERS"], env["ROS_AUTOMATIC_DISCOVERY_RANGE"]) == (
+        str(CLOUD_DOMAIN_ID), ADDR_A, "LOCALHOST")
+    assert CLOUD_DOMAIN_ID != DOMAIN_ID
 
 
 def _shm_ports(pid: int) -> set[str]:
@@ -356,7 +414,7 @@ def test_cloud_in_another_namespace_over_a_lossy_link(link, tmp_path):
     out = tmp_path / "session"
     cloud_log = tmp_path / "cloud.log"
     with cloud_log.open("w") as log:
-        cloud = subprocess.Popen(link.exec_cmd(link.ns_b, str(cloud_exe)), env=_ros_env(ADDR_A),
+        cloud = subprocess.Popen(link.exec_cmd(link.ns_b, str(cloud_exe)), env=_ros_env(ADDR_A, CLOUD_DOMAIN_ID),
                                  stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     session = None
     try:
@@ -365,7 +423,8 @@ def test_cloud_in_another_namespace_over_a_lossy_link(link, tmp_path):
         start = time.monotonic()
         session = subprocess.Popen(
             link.exec_cmd(link.ns_a, str(cli), "session", "--external-cloud", "--horizon", "10",
-                          "--steps", str(STEPS), "--seed", "1", "--domain-id", str(DOMAIN_ID), "--out", str(out)),
+                          "--steps", str(STEPS), "--seed", "1", "--domain-id", str(DOMAIN_ID),
+                          "--cloud-domain-id", str(CLOUD_DOMAIN_ID), "--out", str(out)),
             env=_ros_env(ADDR_B), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
         watch = _ShmWatch(session.pid, cloud.pid)
         watch.start()
@@ -396,7 +455,7 @@ def test_cloud_in_another_namespace_over_a_lossy_link(link, tmp_path):
             d: {**v, "loss": round(link.loss_fraction(v), 4)} for d, v in delta.items()},
         "steps": summary["steps"], "mpc_inputs": mpc, "fallbacks": summary["fallbacks"],
         "plant_holds": summary["plant_holds"], "step_latency_ms": summary["step_latency_ms"],
-        "session_wall_s": round(wall, 1), "domain_id": DOMAIN_ID,
+        "session_wall_s": round(wall, 1), "domain_id": DOMAIN_ID, "cloud_domain_id": CLOUD_DOMAIN_ID,
         "shm_ports_mapped": {"session": sorted(watch.seen[0]), "cloud": sorted(watch.seen[1])},
     }
     print("multihost netns:", json.dumps(report, indent=2))
@@ -420,3 +479,150 @@ def test_cloud_in_another_namespace_over_a_lossy_link(link, tmp_path):
     assert mpc + summary["fallbacks"] == STEPS, report
     assert mpc >= STEPS // 2, report  # the loop closed through the cloud for most steps
     assert summary["solution_error"] is not None and summary["solution_error"] < 1e-5, report
+
+
+# -- issue 14: the plant domain never leaves the plant host ---------------------------------------------
+#: Counts every IPv4 UDP packet on a device (AF_PACKET, both directions) by direction (sent by the address
+#: ``argv[4]`` or not) and by the DDS domain whose RTPS port block (``7400 + 250 d`` …) its source or
+#: destination port is in, until the stop file appears.
+_SNIFFER = r"""
+import json, os, socket, struct, sys, time
+from collections import Counter
+dev, stop, domains, me = sys.argv[1], sys.argv[2], [int(d) for d in sys.argv[3].split(",")], sys.argv[4]
+s = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(0x0003))
+s.bind((dev, 0))
+s.settimeout(0.1)
+print("ready", flush=True)
+counts, total = Counter(), 0
+while not os.path.exists(stop):
+    try:
+        frame = s.recv(65535)
+    except TimeoutError:
+        continue
+    ip = frame[14:]
+    if len(ip) < 28 or ip[0] >> 4 != 4 or ip[9] != 17:
+        continue
+    total += 1
+    ihl = (ip[0] & 15) * 4
+    sport, dport = struct.unpack("!HH", ip[ihl:ihl + 4])
+    way = "sent" if socket.inet_ntoa(ip[12:16]) == me else "received"
+    for d in domains:
+        if any(7400 + 250 * d <= p < 7400 + 250 * (d + 1) for p in (sport, dport)):
+            counts[f"{way} {d}"] += 1
+print(json.dumps({"udp_packets": total, "by_domain": counts}), flush=True)
+"""
+
+#: A participant of the "cloud host" that tries hard to reach the plant host: static peer = its address.
+_REMOTE_SPY = r"""
+import json, os, sys, time
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy
+from mpc_privacy_msgs.msg import ControlInput, PlantState
+domain, stop = int(sys.argv[1]), sys.argv[2]
+rclpy.init(domain_id=domain)
+node = Node("remote_spy")
+qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.BEST_EFFORT)
+got = {"/plant/state": 0, "/plant/control": 0}
+def count(topic):
+    def cb(_msg):
+        got[topic] += 1
+    return cb
+node.create_subscription(PlantState, "/plant/state", count("/plant/state"), qos, raw=True)
+node.create_subscription(ControlInput, "/plant/control", count("/plant/control"), qos, raw=True)
+print("ready", flush=True)
+seen = set()
+while not os.path.exists(stop):
+    rclpy.spin_once(node, timeout_sec=0.05)
+    seen.update(n for n in node.get_node_names() if n != "remote_spy")
+print(json.dumps({"domain": domain, "nodes": sorted(seen), "received": got}), flush=True)
+"""
+
+
+#: Steps of the probed sessions: about 10 s here, several of the spies' periodic discovery announcements
+#: (Fast DDS: every 3 s after an initial burst), so that a reachable plant host is found well before the end.
+PROBE_STEPS = 2000
+
+
+def _in_own_host(link: Link, ns: str, *cmd: str) -> list[str]:
+    """``cmd`` in namespace ``ns`` with a /dev/shm of its own (a mount namespace: the other "host" does
+    not share the plant host's shared-memory segments, as a real second host would not)."""
+    return link.exec_cmd(ns, "unshare", "--mount", "sh", "-c",
+                         'mount -t tmpfs -o size=64m tmpfs /dev/shm && exec "$@"', "sh", *cmd)
+
+
+def _ready(proc: subprocess.Popen, what: str) -> None:
+    assert proc.stdout is not None
+    line = proc.stdout.readline().strip()
+    assert line == "ready", f"{what}: {line!r} {proc.stderr.read() if proc.stderr and proc.poll() is not None else ''}"
+
+
+def _probe_the_plant_host(link: Link, tmp_path: Path, name: str, session_env: dict[str, str]) -> dict:
+    """A whole session on the plant host (namespace A, every node on loopback), while remote spies in the
+    cloud namespace (B) on the plant domain's id, the cloud domain's id and domain 0 — each with the
+    plant host as static peer — listen, and a capture on A's veth counts RTPS packets by domain."""
+    _, cli = _executables()
+    stop = tmp_path / f"{name}.stop"
+    domains = (DOMAIN_ID, CLOUD_DOMAIN_ID, 0)  # domain 0 only inside these namespaces of the test's own
+    sniffer = subprocess.Popen(link.exec_cmd(link.ns_a, sys.executable, "-c", _SNIFFER, link.dev_a, str(stop),
+                                             ",".join(map(str, domains)), ADDR_A),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    spies = {}
+    session = None
+    try:
+        _ready(sniffer, "sniffer")
+        for d in domains:
+            spies[d] = subprocess.Popen(_in_own_host(link, link.ns_b, sys.executable, "-c", _REMOTE_SPY, str(d),
+                                                     str(stop)),
+                                        env=_ros_env(ADDR_A, d), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                        text=True, start_new_session=True)
+            _ready(spies[d], f"spy on domain {d}")
+        time.sleep(2.0)  # the spies' initial announcements to the plant host are out
+        session = subprocess.run(
+            link.exec_cmd(link.ns_a, str(cli), "session", "--horizon", "5", "--steps", str(PROBE_STEPS), "--seed", "2",
+                          "--domain-id", str(DOMAIN_ID), "--cloud-domain-id", str(CLOUD_DOMAIN_ID),
+                          "--out", str(tmp_path / name)),
+            env=session_env, capture_output=True, text=True, timeout=240)
+        time.sleep(1.0)
+    finally:
+        stop.touch()
+    outputs = {d: json.loads(p.communicate(timeout=30)[0].strip().splitlines()[-1]) for d, p in spies.items()}
+    capture = json.loads(sniffer.communicate(timeout=30)[0].strip().splitlines()[-1])
+    assert session is not None and session.returncode == 0, session.stderr[-3000:] if session else None
+    summary = json.loads((tmp_path / name / "summary.json").read_text())
+    return {"spies": outputs, "capture": capture, "steps": summary["steps"],
+            "wall_time_s": round(summary["wall_time_s"], 1)}
+
+
+def test_the_plant_domain_is_unreachable_from_the_cloud_namespace(link, tmp_path):
+    """Issue 14: from the cloud host, nothing of the plant domain can be discovered or received, and no
+    RTPS packet of the plant domain crosses the link. The control run shows the probe would see a leak:
+    the same session without the plant side's loopback-only transport (discovery LOCALHOST alone only
+    stops the plant host from *looking* for peers; its sockets listen on every interface, so a remote
+    participant that names it as a static peer finds it)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("ROS_STATIC_PEERS", "ROS_LOCALHOST_ONLY",
+                                                            *PROFILE_ENV_VARS)}
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    open_profile = tmp_path / "default_transports.xml"  # the control: Fast DDS's builtin transports
+    open_profile.write_text('<?xml version="1.0" encoding="UTF-8" ?>\n'
+                            '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
+                            '  <participant profile_name="open" is_default_profile="true"><rtps/></participant>\n'
+                            '</profiles>\n')
+    control = _probe_the_plant_host(link, tmp_path, "control", dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=str(
+        open_profile)))
+    gateway = _probe_the_plant_host(link, tmp_path, "gateway", env)
+    print("plant domain from the cloud namespace:", json.dumps({"control (no loopback-only transport)": control,
+                                                                "gateway": gateway}, indent=2))
+    p, c = f"sent {DOMAIN_ID}", f"sent {CLOUD_DOMAIN_ID}"  # RTPS packets the plant host sent, by domain
+    # The probe works: without the plant side's transport the spy on the plant domain finds and reads the loop.
+    leak = control["spies"][DOMAIN_ID]
+    assert "plant" in leak["nodes"] and leak["received"]["/plant/state"] > 0, control
+    assert control["capture"]["by_domain"].get(p, 0) > 0, control
+    # The gateway: nothing of the plant host is found on any of the three domains, nothing received, no packet.
+    for d, spy in gateway["spies"].items():
+        assert spy["nodes"] == [], (d, gateway)
+        assert spy["received"] == {"/plant/state": 0, "/plant/control": 0}, (d, gateway)
+    assert gateway["capture"]["by_domain"].get(p, 0) == 0, gateway
+    assert gateway["capture"]["by_domain"].get(c, 0) == 0, gateway  # on one host the cloud side stays there too
+    assert gateway["capture"]["by_domain"].get(f"received {DOMAIN_ID}", 0) > 0, gateway  # the spies' attempts
+    assert gateway["steps"] == PROBE_STEPS, gateway

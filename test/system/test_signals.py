@@ -108,17 +108,42 @@ def _series(pkg: str, exe: str, ready: str, seed: int, tmp: Path) -> list[str]:
     return failures
 
 
-#: Signals sent this long after the process started, before its node is up: during the imports
-#: of rclpy and of the node module (0.1–0.8 s here). The first ~70 ms of a process are the
-#: interpreter's own start-up and the console script's ``importlib.metadata`` import, before any
-#: project code runs: a signal there is Python's default (KeyboardInterrupt), and is not tried.
-EARLY_DELAYS = (0.15, 0.3, 0.6)
+#: Signals sent this long after the process installed its stop handlers, before its node is up:
+#: during the imports of rclpy and of the node module (0.1–0.8 s here). What comes before the
+#: handlers — the interpreter's own start-up and the console script's ``importlib.metadata``
+#: import, ~70 ms on an idle machine and several times that on a loaded one — runs no project code:
+#: a signal there is Python's default (KeyboardInterrupt), and is not tried. The handlers' moment is
+#: read from the kernel, not guessed from a clock: Python itself catches SIGINT from its start, but
+#: SIGTERM only once :func:`~mpc_privacy_cloud.ros.main.handle_stop_signals` has run.
+EARLY_DELAYS = (0.0, 0.1, 0.3)
+HANDLER_TIMEOUT = 20.0
+
+
+def _catches_sigterm(pid: int) -> bool | None:
+    """Whether process ``pid`` has a SIGTERM handler (``SigCgt`` of /proc/PID/status); None once it is gone."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    for line in status.splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) & (1 << (signal.SIGTERM - 1)))
+    return None
 
 
 def _early_try(cmd: list[str], delay: float) -> str | None:
-    """Start ``cmd``, send SIGINT ``delay`` s later (before the node is up); the failure text or None."""
+    """Start ``cmd``; ``delay`` s after it installed its stop handlers (node not up yet), send SIGINT;
+    the failure text or None."""
     proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
+    deadline = time.monotonic() + HANDLER_TIMEOUT
+    while not _catches_sigterm(proc.pid):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            os.killpg(proc.pid, signal.SIGKILL)
+            out, _ = proc.communicate()
+            text = out.decode(errors="replace")[-3000:]
+            return f"no stop handler within {HANDLER_TIMEOUT} s (exit {proc.returncode})\n{text}"
+        time.sleep(0.002)
     time.sleep(delay)
     os.killpg(proc.pid, signal.SIGINT)
     try:
@@ -126,10 +151,10 @@ def _early_try(cmd: list[str], delay: float) -> str | None:
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-        return f"SIGINT after {delay} s: did not exit within {EXIT_TIMEOUT} s"
+        return f"SIGINT {delay} s after the handlers: did not exit within {EXIT_TIMEOUT} s"
     text = out.decode(errors="replace")
     if proc.returncode != 0 or "ERROR" in text or "Traceback" in text:
-        return f"SIGINT after {delay} s: exit {proc.returncode}\n{text[-3000:]}"
+        return f"SIGINT {delay} s after the handlers: exit {proc.returncode}\n{text[-3000:]}"
     return None
 
 

@@ -76,7 +76,7 @@ def _wait_for_text(path: Path, text: str, proc: subprocess.Popen, timeout: float
 @pytest.mark.parametrize("order", list(ORDERS), ids=list(ORDERS))
 def test_any_start_order_gives_a_complete_bag_and_no_fallback(order, tmp_path):
     from mpc_privacy_attack.bag import read_session
-    from mpc_privacy_msgs.msg import ControlInput, QPSolution
+    from mpc_privacy_msgs.msg import ControlInput
 
     bag = tmp_path / "bag"
     overrides = {"cloud": [], "eavesdropper": [], "proxy": [f"horizon:={N}"],
@@ -111,12 +111,12 @@ def test_any_start_order_gives_a_complete_bag_and_no_fallback(order, tmp_path):
     assert [s["step"] for s in data.states] == list(range(K)), data.counts
     assert [u["step"] for u in data.inputs] == list(range(K)), data.counts
     assert [u["source"] for u in data.inputs] == [ControlInput.SOURCE_MPC] * K
-    assert sorted(i["instance"] for i in data.instances) == list(range(K))
-    assert sorted(s["instance"] for s in data.solutions) == list(range(K))
-    assert {s["status"] for s in data.solutions} <= {QPSolution.STATUS_SOLVED, QPSolution.STATUS_ALMOST_SOLVED}
+    assert sorted(i.index for i in data.instances) == list(range(K))
+    assert sorted(s.instance for s in data.solutions) == list(range(K))
+    assert all(s.ok for s in data.solutions)  # SOLVED or ALMOST_SOLVED
     assert len(data.structures) == 1
-    assert data.structures[0]["mechanism"] == "affine_permuted" and data.structures[0]["horizon"] == N
-    assert {i["key_id"] for i in data.instances} == {data.structures[0]["key_id"]}
+    assert data.structures[0].mechanism == "affine_permuted" and data.structures[0].horizon == N
+    assert {i.key_id for i in data.instances} == {data.structures[0].key_id}
 
 
 def test_plant_alone_starts_after_start_timeout_with_one_warning(tmp_path):

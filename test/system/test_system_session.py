@@ -86,13 +86,13 @@ def test_session_matches_the_plain_closed_loop_and_records_everything(mechanism,
     assert np.array_equal(np.array([s["x"] for s in data.states]), np.array(sent["x"][:STEPS]))
     assert np.array_equal(u_bag, np.array(sent["u"]))
     if separate:
-        hs = data.handshakes[0]["handshake"]
+        hs = data.handshakes[0]
         assert hs.mechanism == mechanism
         for name in ("A", "B", "C", "M", "P", "Ex", "Eu", "lo", "hi", "Cy", "y_lo", "y_hi"):
             assert np.array_equal(getattr(hs, name), getattr(sent["structure"], name)), name
     else:
-        assert np.array_equal(data.structures[0]["H"], sent["structure"].H)
-        assert np.array_equal(data.structures[0]["G"], sent["structure"].G)
+        assert np.array_equal(data.structures[0].H, sent["structure"].H)
+        assert np.array_equal(data.structures[0].G, sent["structure"].G)
     steps = [s["step"] for s in data.states]
     assert steps == list(range(STEPS))
 
@@ -111,13 +111,13 @@ def test_eavesdropper_equals_the_library_attack_on_the_same_data(tmp_path, model
         live.setdefault(rec["attack"], []).append(rec)
     # Exact spectrum (issue 9) from the first instances of the epoch.
     s = data.structures[0]
-    N = s["horizon"]
-    m = s["H"].shape[0] // N
-    p = s["G"].shape[0] // (2 * N) - m
+    N = s.horizon
+    m = s.n_variables // N
+    p = s.n_constraints // (2 * N) - m
     live_exact = live["exact_spectrum"][0]  # the first estimate (the later one only fixes the global sign)
     used = live_exact["instances_used"]
     assert used <= EXACT_SPECTRUM_INSTANCES
-    lib = exact_spectrum_attack(s["G"], [i["e"] for i in data.instances[:used]], m=m, p=p, N=N)
+    lib = exact_spectrum_attack(s.G, [i.e for i in data.instances[:used]], m=m, p=p, N=N)
     assert np.array_equal(np.sort_complex(live_exact["eig"]), np.sort_complex(lib.estimates["eigenvalues"]))
     assert all(e["instances_used"] == used for e in live["exact_spectrum"])
     # The spectrum it claims is the plant's, up to the global sign (relative error ~1e-12 here).
@@ -127,8 +127,8 @@ def test_eavesdropper_equals_the_library_attack_on_the_same_data(tmp_path, model
     assert min(np.max(np.abs(np.sort_complex(true) - np.sort_complex(sign * lib.estimates["eigenvalues"])))
                for sign in (1, -1)) < 1e-8
     # Theorem 6 on the whole recorded stream equals the last live estimate.
-    f = np.array([i["f"] for i in data.instances])
-    z = np.array([x["zeta"] for x in data.solutions])
+    f = np.array([i.f for i in data.instances])
+    z = np.array([x.zeta for x in data.solutions])
     batch = theorem6_eigenvalues(f, z)
     last = live["theorem6"][-1]
     assert last["instances_used"] == STEPS
@@ -141,7 +141,7 @@ def test_separate_form_eavesdropper_equals_theorem1_on_the_handshake(tmp_path, m
     from mpc_privacy_attack.attacks.metrics import eig_error
 
     summary, data = _session("separate", tmp_path)
-    hs = data.handshakes[0]["handshake"]
+    hs = data.handshakes[0]
     lib = theorem1_separate(hs.A, hs.B, hs.M[: hs.n + hs.m, : hs.n + hs.m])
     live = [e for e in data.estimates if e["attack"] == "theorem1"]
     assert len(live) == 1

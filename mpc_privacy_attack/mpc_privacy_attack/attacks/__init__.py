@@ -36,7 +36,7 @@ from .dense import (
     theorem4_HF,
     theorem5_instances,
 )
-from .exact_spectrum import ExactSpectrumError, exact_spectrum_attack, rekey_study
+from .exact_spectrum import ExactSpectrumError, exact_spectrum_attack
 from .ho_kalman import HoKalmanResult, block_hankel, ho_kalman
 from .metrics import (
     eig_error,
@@ -46,6 +46,7 @@ from .metrics import (
     relative_error,
     similarity_residual,
     transmission_zeros_of,
+    unmatched_count,
     zero_error,
 )
 from .result import AttackRefused, AttackResult, gap_rank
@@ -85,7 +86,6 @@ __all__ = [
     "match_values",
     "polynomial_input_remark",
     "proposition1_key",
-    "rekey_study",
     "relative_error",
     "row_slice",
     "similarity_residual",
@@ -97,5 +97,6 @@ __all__ = [
     "theorem5_instances",
     "theorem6_eigenvalues",
     "transmission_zeros_of",
+    "unmatched_count",
     "zero_error",
 ]

@@ -43,30 +43,24 @@ So neither row scaling nor a fresh key per instance defends against this attack.
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .exact_spectrum import (
-    _EPS,
-    _MAX_BEAM,
-    _SAFETY,
+from .exact_common import (
+    EPS,
+    SAFETY,
     ExactSpectrumError,
-    _as_instances,
-    _dimensions,
-    _fixed_structure,
-    _Identification,
-    _identify,
-    _relabel,
-    align_block_toeplitz,
-    exact_spectrum_attack,
-    null_rows,
-    pair_rows,
-    resolve_sign,
+    as_instances,
+    box_dimensions,
+    fixed_structure,
 )
+from .exact_spectrum import exact_spectrum_attack
+from .identification import Identification, choose_split, identify, relabel, resolve_sign
 from .result import AttackRefused, AttackResult
+from .row_pairing import null_rows, pair_rows
+from .structural import span_flag, structural_split
 
 __all__ = [
     "ScaledExactSpectrumError",
@@ -76,12 +70,6 @@ __all__ = [
     "structural_split",
     "unscale_pairs",
 ]
-
-#: Relative distance below which a unit row lies in a span: the geometric middle of the
-#: rounding of a member (≲ κ(R)·eps ≈ 1e-12 for paper keys) and the O(1e-2 … 1) distance of a
-#: structurally independent row, i.e. √(_SAFETY·eps) ≈ 5e-7.
-_SPAN_TOL = float(np.sqrt(_SAFETY * _EPS))
-
 
 class ScaledExactSpectrumError(ExactSpectrumError):
     """Malformed input to the row-scaled exact-spectrum attack (shapes, non-finite data)."""
@@ -102,7 +90,7 @@ def normalise_rows(G: np.ndarray, E: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def _row_rounding(E: np.ndarray) -> np.ndarray:
     """Rounding scale of each row's normalised bounds ``E`` (``(c, I)``), shape ``(c,)``.
 
-    As :func:`~.exact_spectrum._bound_rounding` (``_SAFETY·c·eps·scale``), with the scale of the
+    As :func:`~.row_pairing.bound_rounding` (``SAFETY·c·eps·scale``), with the scale of the
     row itself, floored by the median scale over rows: a near-zero row of G̃ (a structural
     zero computed with rounding) has normalised bounds ~1/eps larger than the others, which
     must not loosen the tests of the others; the median floor keeps a margin for rows whose
@@ -110,7 +98,7 @@ def _row_rounding(E: np.ndarray) -> np.ndarray:
     """
     scale = np.abs(E).max(axis=1)
     floor = float(np.median(scale)) if scale.size else 0.0
-    return _SAFETY * E.shape[0] * _EPS * np.maximum(scale, max(floor, float(np.finfo(float).tiny)))
+    return SAFETY * E.shape[0] * EPS * np.maximum(scale, max(floor, float(np.finfo(float).tiny)))
 
 
 def unscale_pairs(G: np.ndarray, E: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -134,109 +122,19 @@ def unscale_pairs(G: np.ndarray, E: np.ndarray, pairs: np.ndarray) -> tuple[np.n
     return G / scale[:, None], E / scale[:, None], sums
 
 
-def span_flag(V: np.ndarray, N: int, m: int, p: int) -> list[NDArray[np.intp]]:
-    """Step 5a: the groups ``Γ_t = {rows of u_{t−1}, rows of y_t}``, t = 1 … N, in time order.
-
-    ``V`` ``(N(m+p), Nm)`` holds one row per ``±`` pair (any scaling). The rows of times ≤ t span
-    ``S_t`` of dimension ``tm`` (eq:constraint_all_block_matrices: 𝓖 is block lower triangular);
-    working in the complement of ``S_{t−1}``, ``Γ_t`` is the set of ``m + p`` rows inside the span
-    of the first ``m`` rows found whose span holds exactly ``m + p`` rows. Raises
-    ``AttackRefused`` ("span_flag") when no such set exists (e.g. a zero row in h(1) = CB).
-    """
-    K, nv = V.shape
-    Vu = V / np.linalg.norm(V, axis=1)[:, None]
-    comp = np.eye(nv)  # orthonormal basis (columns) of the complement of S_{t−1}
-    left = np.arange(K)
-    groups: list[NDArray[np.intp]] = []
-    for t in range(1, N + 1):
-        if t == N:
-            group = left
-        else:
-            W = Vu[left] @ comp
-            group = None
-            for sub in itertools.combinations(range(left.size), m):
-                Qs, Rs = np.linalg.qr(W[list(sub)].T)
-                if np.abs(np.diag(Rs)).min() <= _SPAN_TOL:
-                    continue
-                inside = np.linalg.norm(W - (W @ Qs) @ Qs.T, axis=1) <= _SPAN_TOL
-                if int(inside.sum()) == m + p:
-                    group = left[inside]
-                    break
-            if group is None:
-                raise AttackRefused("span_flag", f"no {m} rows span {m + p} rows at output time {t}")
-        assert group is not None  # t = N takes the rest; for t < N the search above raised if none fits
-        groups.append(group)
-        if t < N:
-            _, _, Vt = np.linalg.svd(Vu[group] @ comp)
-            comp = comp @ Vt[m:].T
-            left = np.setdiff1d(left, group)
-    return groups
-
-
-def structural_split(V: np.ndarray, groups: Sequence[NDArray[np.intp]], m: int,
-                     p: int) -> list[NDArray[np.bool_]]:
-    """Step 5b: input masks over the rows of ``V`` consistent with a block-Toeplitz 𝓖.
-
-    For each group in time order, every choice of ``m`` input rows is kept when the partial
-    ``M = Ỹ R̂⁺`` (outputs and inputs of the groups so far, blocks in group order) aligns as
-    block-Toeplitz up to signed relabellings within ``_SAFETY·κ(R̂)·eps·‖M‖`` per entry (the
-    forward error of the solve, as in the unscaled attack). Raises ``AttackRefused``
-    ("block_toeplitz_alignment" if no choice survives, "alignment_unique" if the beam exceeds
-    its cap).
-    """
-    choices = [np.array(c, dtype=np.intp) for c in itertools.combinations(range(m + p), m)]
-    beam: list[tuple[NDArray[np.intp], ...]] = [()]
-    for t in range(1, len(groups) + 1):
-        new = []
-        for hyp in beam:
-            for choice in choices:
-                h = (*hyp, choice)
-                ins = np.concatenate([groups[k][h[k]] for k in range(t)])
-                outs = np.concatenate([np.delete(groups[k], h[k]) for k in range(t)])
-                R_hat = V[ins]
-                M = np.linalg.lstsq(R_hat.T, V[outs].T, rcond=None)[0].T  # (tp, tm); Ỹ rows lie in span R̂
-                tol = _SAFETY * np.linalg.cond(R_hat) * _EPS * np.linalg.norm(M, 2)
-                try:
-                    align_block_toeplitz(M.reshape(t, p, t, m).transpose(0, 2, 1, 3), tol)
-                except AttackRefused:
-                    continue
-                new.append(h)
-        if not new:
-            raise AttackRefused("block_toeplitz_alignment",
-                                f"no choice of input rows at time {t - 1} aligns as block-Toeplitz")
-        if len(new) > _MAX_BEAM:
-            raise AttackRefused("alignment_unique", f"more than {_MAX_BEAM} input/output splits at time {t - 1}")
-        beam = new
-    masks = []
-    for hyp in beam:
-        mask = np.zeros(V.shape[0], dtype=bool)
-        for group, choice in zip(groups, hyp, strict=True):
-            mask[group[choice]] = True
-        masks.append(mask)
-    return masks
-
-
 def _one_instance_identification(G1: np.ndarray, pairs: NDArray[np.intp], N: int, m: int, p: int,
-                                 n: int | None) -> _Identification:
-    """Steps 5a–5b and the final choice: exact realisation (residual within ``_SAFETY`` of the
+                                 n: int | None) -> Identification:
+    """Steps 5a–5b and the final choice: exact realisation (residual within ``SAFETY`` of the
     best), then least order, which must be unique (else "rows_separable")."""
     V = G1[pairs[:, 0]]
     masks = structural_split(V, span_flag(V, N, m, p), m, p)
-    found: list[_Identification] = []
+    found: list[Identification] = []
     for mask in masks:
         try:
-            found.append(_identify(G1, pairs, mask, N, m, p, n))
+            found.append(identify(G1, pairs, mask, N, m, p, n))
         except AttackRefused:
             continue
-    if not found:
-        raise AttackRefused("rows_separable", "no structural input/output split realises its Markov data")
-    floor = _SAFETY * max(min(f.residual for f in found), _EPS)
-    found = [f for f in found if f.residual <= floor]
-    order = min(f.hk.n for f in found)
-    best = [f for f in found if f.hk.n == order]
-    if len(best) > 1:
-        raise AttackRefused("rows_separable", f"{len(best)} structural input/output splits fit G̃ equally well")
-    return best[0]
+    return choose_split(found, "structural")
 
 
 def scaled_exact_spectrum_attack(
@@ -268,9 +166,9 @@ def scaled_exact_spectrum_attack(
     malformed input.
     """
     try:
-        G0 = _fixed_structure(G_tilde)
-        m_, p_ = _dimensions(G0.shape, N, m, p)
-        E = _as_instances(e_tilde_list, G0.shape[0])
+        G0 = fixed_structure(G_tilde)
+        m_, p_ = box_dimensions(G0.shape, N, m, p)
+        E = as_instances(e_tilde_list, G0.shape[0])
     except AttackRefused:
         raise
     except ExactSpectrumError as exc:
@@ -286,8 +184,8 @@ def scaled_exact_spectrum_attack(
     keep = np.flatnonzero(~zero)
     Gn, En = normalise_rows(G0[keep], E[keep])
     # Normalisation costs a few roundings per entry; a true anti-parallel pair then matches to
-    # the rounding of a length-Nm row, which _SAFETY·Nm·eps bounds generously (as unscaled).
-    pairs = pair_rows(Gn, En, rtol=_SAFETY * G0.shape[1] * _EPS, e_tol=_row_rounding(En))
+    # the rounding of a length-Nm row, which SAFETY·Nm·eps bounds generously (as unscaled).
+    pairs = pair_rows(Gn, En, rtol=SAFETY * G0.shape[1] * EPS, e_tol=_row_rounding(En))
     G1k, E1k, sums = unscale_pairs(Gn, En, pairs)
     G1 = np.zeros_like(G0)
     E1 = np.zeros_like(E)
@@ -296,7 +194,7 @@ def scaled_exact_spectrum_attack(
                                "pair_sum_spread": float(sums.max() / sums.min()), "rows_normalised": True}
     if E.shape[1] >= 2:
         inner = exact_spectrum_attack(G1, list(E1.T), m=m_, p=p_, N=N, n=n, sign_reference=sign_reference)
-        names = ("eigenvalues", "eigenvalues_flipped", "markov", "A", "B", "C", "key_R")
+        names = ("eigenvalues", "eigenvalues_flipped", "markov", "A", "B", "C", "key_R", "input_rows")
         return AttackResult(
             name="scaled_exact_spectrum",
             estimates={k: inner.estimates[k] for k in names},
@@ -311,7 +209,7 @@ def scaled_exact_spectrum_attack(
     ident = _one_instance_identification(G1, pairs, N, m_, p_, n)
     eig, markov, hk = ident.eig, ident.markov, ident.hk
     eig, markov, hk, sign_resolved = resolve_sign(eig, markov, hk, ident.split, N, sign_reference)
-    key_R, _, _ = _relabel(ident, E1k, N)
+    key_R, _, _ = relabel(ident, E1k, N)
     diag.update(ident.diag)
     diag.update({"instances": 1, "N": N, "m": m_, "p": p_, "separated_by": "structure:span_flag",
                  "order": hk.n, "hankel_gap": hk.gap, "hankel_shift_residual": hk.shift_residual,
@@ -319,7 +217,7 @@ def scaled_exact_spectrum_attack(
     return AttackResult(
         name="scaled_exact_spectrum",
         estimates={"eigenvalues": eig, "eigenvalues_flipped": -eig, "markov": markov, "A": hk.A, "B": hk.B,
-                   "C": hk.C, "key_R": key_R},
+                   "C": hk.C, "key_R": key_R, "input_rows": np.sort(keep[ident.in_pairs.ravel()])},
         diagnostics=diag,
         preconditions={"rows_paired": True, "positive_widths": True, "span_flag": True, **ident.pre},
     )

@@ -67,14 +67,19 @@ def block_hankel(markov: Array, rows: int, cols: int, shift: int = 0) -> Array:
     return markov[idx].transpose(0, 2, 1, 3).reshape(rows * p, cols * m)
 
 
-def ho_kalman(markov: Array, n: int | None = None, *, rtol: float = 1e-9) -> HoKalmanResult:
+def ho_kalman(markov: Array, n: int | None = None, *, rtol: float = 1e-9,
+              entry_tol: float | None = None, band: float = 1e3) -> HoKalmanResult:
     """Realise ``(A, B, C)`` from Markov parameters ``markov`` of shape ``(K, p, m)``.
 
-    ``markov[k-1] = h(k) = C A^{k−1} B`` (eq:markov). If ``n`` is ``None`` the
-    order is the largest singular-value gap of 𝓗₀ among values above
-    ``rtol·s₁``. Raises :class:`AttackRefused` if there are too few Markov
-    parameters (``K < 2n+1`` for the given ``n``, or ``K < 3``), the data are
-    zero, or the order exceeds what the Hankel matrix can show.
+    ``markov[k-1] = h(k) = C A^{k−1} B`` (eq:markov). If ``n`` is ``None`` the order is chosen
+    from the singular values of 𝓗₀: with ``entry_tol`` (a bound on the rounding of each entry
+    of ``markov``) it is the number of values above the rounding bound
+    ``entry_tol·√(rows·p·cols·m) ≥ ‖Δ𝓗₀‖_F ≥ ‖Δ𝓗₀‖₂`` (Weyl), and the next value must be at the
+    rounding level (``gap_rank`` with ``noise``, margin ``band``), else
+    ``AttackRefused("order_identifiable")``; without it, the largest gap among values above
+    ``rtol·s₁``. Raises :class:`AttackRefused` if there are too few Markov parameters
+    (``K < 2n+1`` for the given ``n``, or ``K < 3``), the data are zero, or the order exceeds
+    what the Hankel matrix can show.
     """
     h = np.asarray(markov, dtype=np.float64)
     if h.ndim != 3:
@@ -96,7 +101,8 @@ def ho_kalman(markov: Array, n: int | None = None, *, rtol: float = 1e-9) -> HoK
     if s[0] == 0.0:
         raise AttackRefused("nonzero Markov parameters", "all Markov parameters are zero")
     if n is None:
-        order, gap = gap_rank(s, rtol=rtol)
+        noise = None if entry_tol is None else float(entry_tol) * float(np.sqrt(H0.size))
+        order, gap = gap_rank(s, rtol=rtol, noise=noise, band=band)
     else:
         if n > s.size:
             raise AttackRefused("N >= 2n+1", f"Hankel matrix has only {s.size} singular values, order {n}")

@@ -19,6 +19,7 @@ __all__ = [
     "relative_error",
     "similarity_residual",
     "transmission_zeros_of",
+    "unmatched_count",
     "zero_error",
 ]
 
@@ -47,13 +48,23 @@ def match_values(true: object, est: object) -> tuple[NDArray, NDArray]:
 def eig_error(true: object, est: object) -> float:
     """Permutation-invariant eigenvalue error: max over matched pairs of ``|λ̂ − λ| / |λ|``.
 
-    Uses an optimal assignment (scipy.optimize.linear_sum_assignment); if the counts differ
-    the unmatched values are ignored and ``inf`` is returned only when either set is empty.
+    The two multisets are matched by an optimal assignment (scipy.optimize.linear_sum_assignment
+    on ``|λ̂ − λ|``); every entry left unmatched (the counts differ: an estimate of the wrong
+    order, a missing or an extra eigenvalue) scores ``inf``, so the result is ``inf`` whenever
+    the counts differ, and also when either set is empty (issue 16: a wrong order is never a
+    good score). See :func:`unmatched_count` for how many entries are unmatched.
     """
-    t, e = match_values(true, est)
-    if t.size == 0:
+    t = np.asarray(true, dtype=complex).reshape(-1)
+    e = np.asarray(est, dtype=complex).reshape(-1)
+    if t.size == 0 or e.size == 0 or t.size != e.size:
         return float("inf")
+    t, e = match_values(t, e)
     return float(np.max(np.abs(e - t) / np.maximum(np.abs(t), np.finfo(float).tiny)))
+
+
+def unmatched_count(true: object, est: object) -> int:
+    """Entries of the two spectra that :func:`eig_error` cannot match: ``|#true − #est|``."""
+    return abs(np.asarray(true).size - np.asarray(est).size)
 
 
 def zero_error(true_zeros: object, est_zeros: object) -> float:

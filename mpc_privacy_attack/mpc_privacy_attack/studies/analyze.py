@@ -3,8 +3,14 @@
 The bag is decoded with the definitions embedded in it; what the cloud saw is replayed, in the
 recorded order, through the same :class:`~mpc_privacy_attack.eavesdropper_core.EavesdropperCore` the live
 eavesdropper runs, so the offline estimates equal the live ones (checked and reported as
-``matches_live``). Writes ``report.json``, ``report.md`` and PNG figures. Ground-truth errors are
-computed only when a model is given (``--truth``), outside the cloud's view.
+``matches_live``). Writes ``report.json``, ``report.md``, ``report.html`` (self-contained) and PNG
+figures. Ground-truth errors are computed only when a model is given (``--truth``), outside the cloud's view.
+
+Two-domain sessions (issue 14) record two bags: the cloud-side bag (what the cloud saw: the
+evidence) and the plant-side bag (states and inputs: the ground truth of the loop). Either or both
+may be given (or the session's bag directory, which holds both): the attacks run on the cloud
+traffic only; the recorded loop (RMSE, the outputs/inputs figure) comes from the plant-side bag
+when one is given (``truth_source`` in the report). The key is never needed.
 
 A bag is evidence: messages that cannot be decoded or are malformed are left out of the analysis
 and counted by topic and reason (``skipped_messages`` in report.json, listed in report.md; see
@@ -17,14 +23,16 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mpc_privacy_attack.bag import SessionData, needs_recovery, read_session, recover_bag
+from mpc_privacy_attack.bag import SessionData, bag_parts, needs_recovery, read_session, recover_bag
 from mpc_privacy_attack.eavesdropper_core import EavesdropperCore, Estimate, evaluate
 from mpc_privacy_attack.eigen_format import eig_pairs, format_eigenvalues
+from mpc_privacy_attack.studies.report_html import write_analyze_html
 from mpc_privacy_cloud.ros import topics
 from mpc_privacy_plant.models import PlantModel
 
@@ -38,8 +46,9 @@ def replay(data: SessionData, *, n: int | None = None,
     re-raised when not.
     """
     core = EavesdropperCore(n=n)
-    handlers = {topics.QP_STRUCTURE: core.on_structure, topics.QP_INSTANCE: core.on_instance,
-                topics.QP_SOLUTION: core.on_solution, topics.SEPARATE_HANDSHAKE: core.on_handshake}
+    handlers: dict[str, Callable[[Any], list[Estimate]]] = {
+        topics.QP_STRUCTURE: core.on_structure, topics.QP_INSTANCE: core.on_instance,
+        topics.QP_SOLUTION: core.on_solution, topics.SEPARATE_HANDSHAKE: core.on_handshake}
     estimates: list[Estimate] = []
     for topic, view in data.cloud_stream():
         try:
@@ -77,9 +86,22 @@ def compare_with_live(estimates: list[Estimate], live: list[dict[str, Any]]) -> 
             "matches_live": compared > 0 and missing == 0 and worst == 0.0}
 
 
-def analyze_bag(bag: Path | str, out: Path | str, *, truth: PlantModel | None = None,
+def plant_side(part: Path) -> bool:
+    """Is the bag ``part`` a plant-side recording (issue 14: only ``/plant/*`` topics, no cloud topic)?"""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([part]) as reader:
+        recorded = {c.topic for c in reader.connections}
+    return bool(recorded) and recorded <= {topics.PLANT_STATE, topics.PLANT_CONTROL}
+
+
+def analyze_bag(bag: Path | str | Sequence[Path | str], out: Path | str, *, truth: PlantModel | None = None,
                 figures: bool = True) -> dict[str, Any]:
-    """Analyse one session bag; returns the report (also written to ``out``)."""
+    """Analyse a recorded session; returns the report (also written to ``out``).
+
+    ``bag``: one bag, a session's bag directory (``plant/`` and ``cloud/``), or a list of bags
+    (e.g. the cloud-side and the plant-side bag); see :func:`~mpc_privacy_attack.bag.bag_parts`.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     recovery = None
@@ -87,18 +109,32 @@ def analyze_bag(bag: Path | str, out: Path | str, *, truth: PlantModel | None = 
         target = out / "recovered_bag"
         if target.exists():
             shutil.rmtree(target)
-        recovery = recover_bag(bag, target)
-        bag = target
-    data = read_session(bag)
+        parts = bag_parts(bag)
+        if len(parts) == 1:
+            recovery = recover_bag(parts[0], target)
+            bag = target
+        else:  # every part into target/<i>-<name> (recovered, or copied as it is)
+            recovery = recover_bag(_staged(parts, out / "staged_parts"), target)
+            bag = target
+    parts = bag_parts(bag)
+    truth_parts = [p for p in parts if plant_side(p)] if len(parts) > 1 else []
+    data = read_session(parts)
+    if truth_parts:  # the plant-side bag is the truth of the loop: states and inputs only from it
+        loop = read_session(truth_parts)
+        data.states, data.inputs = loop.states, loop.inputs
     if not data.structures and not data.handshakes:
         from mpc_privacy_attack.bag import BagError
 
         raise BagError(f"{bag}: the bag holds no QP structure: nothing the cloud saw can be analysed")
     replay_errors: dict[str, dict[str, int]] = {}
     core, estimates = replay(data, errors=replay_errors)
-    mechanisms = sorted({s["mechanism"] for s in data.structures + data.handshakes})
+    mechanisms = sorted({s.mechanism for s in data.structures} | {h.mechanism for h in data.handshakes})
     report: dict[str, Any] = {
-        "bag": str(bag),
+        "bag": str(bag) if isinstance(bag, str | Path) else " + ".join(map(str, bag)),
+        "bags": {"plant_side": [str(p) for p in truth_parts],
+                 "other": [str(p) for p in parts if p not in truth_parts]},
+        "truth_source": ("plant-side bag" if truth_parts else "recorded loop" if data.states else "none")
+                        + (" + model" if truth is not None else ""),
         "messages": data.counts,
         "skipped_messages": data.skipped,
         "replay_errors": replay_errors,
@@ -136,7 +172,26 @@ def analyze_bag(bag: Path | str, out: Path | str, *, truth: PlantModel | None = 
         report["figures"], report["figure_errors"] = _figures(data, core, series, truth, out)
     (out / "report.json").write_text(json.dumps(report, indent=2, default=float))
     (out / "report.md").write_text(render_markdown(report))
+    write_analyze_html(report, out / "report.html")  # the same report, self-contained, for a browser
     return report
+
+
+def _staged(parts: list[Path], stage: Path) -> Path:
+    """A session bag directory at ``stage`` made of links to the two ``parts``: ``plant`` for the one
+    that holds only plant topics (or is named so), ``cloud`` for the other."""
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir(parents=True)
+    if len(parts) != 2:
+        from mpc_privacy_attack.bag import BagError
+
+        raise BagError(f"{' + '.join(map(str, parts))}: an unclosed bag among more than two cannot be recovered "
+                       "together; recover each with recover_bag()")
+    for part in parts:
+        name = "plant" if part.name == "plant" or (part.name != "cloud" and (part / "metadata.yaml").exists()
+                                                    and plant_side(part)) else "cloud"
+        (stage / name).symlink_to(part.resolve(), target_is_directory=True)
+    return stage
 
 
 def _figures(data: SessionData, core: EavesdropperCore, series: dict[str, tuple[list[int], list[float]]],
@@ -210,10 +265,14 @@ def render_markdown(report: dict[str, Any]) -> str:
     def fmt(v: Any) -> str:
         return "—" if v is None else f"{v:.3g}"
 
+    def fmt_eig(a: dict[str, Any]) -> str:
+        # evaluate(): eig_rel_error None with eig_unmatched > 0 is an infinite error (wrong order, issue 16)
+        return f"∞ ({a['eig_unmatched']} unmatched)" if a.get("eig_unmatched") else fmt(a.get("eig_rel_error"))
+
     for name, a in report["attacks"].items():
         eig = format_eigenvalues(a["eig_est"], sort=True)
         sign = " (± global sign)" if a.get("sign_ambiguous") else ""
-        lines.append(f"| {name} | {a['instances_used']} | {eig}{sign} | {fmt(a.get('eig_rel_error'))} | "
+        lines.append(f"| {name} | {a['instances_used']} | {eig}{sign} | {fmt_eig(a)} | "
                      f"{fmt(a.get('eps_A'))} | {fmt(a.get('eps_B'))} |")
     if "eig_true" in report:
         lines.append("")

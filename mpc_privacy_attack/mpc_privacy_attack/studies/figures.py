@@ -11,8 +11,9 @@
 * Figure 4 (fig:eigen_values): the eavesdropper's last Theorem 6 (thrm:iden_R_r_P_with_F)
   eigenvalue estimate in each session of Figure 1 (from the bag's ``/attack/estimate``).
 
-``figures.json`` holds every plotted number with the paper's numbers beside ours. No rclpy import
-here (the sessions import it themselves).
+``figures.json`` holds every plotted number with the paper's numbers beside ours, and
+:func:`format_markdown` the result file of ``make figures``. No rclpy import at module level (the
+sessions import it themselves).
 """
 
 from __future__ import annotations
@@ -26,11 +27,16 @@ from typing import Any
 import numpy as np
 
 from mpc_privacy_attack.attacks import AttackRefused, eig_error, epsilon_Y, theorem4_HF, transmission_zeros_of
-from mpc_privacy_attack.attacks.metrics import match_values, relative_error
+from mpc_privacy_attack.attacks.metrics import match_values, relative_error, unmatched_count
+from mpc_privacy_attack.bag import read_session
+from mpc_privacy_attack.errors import AttackError
 from mpc_privacy_attack.studies import plots
+from mpc_privacy_attack.studies import results as results_md
+from mpc_privacy_attack.system.session import SessionConfig, run_session
+from mpc_privacy_cloud.ros.domains import resolve_domain_id
 from mpc_privacy_plant.models import PlantModel, load_model
 
-__all__ = ["PAPER", "FiguresError", "run_figures"]
+__all__ = ["PAPER", "FiguresError", "format_markdown", "run_figures"]
 
 #: The paper's Section 6 numbers (sec:num_sim), reported beside ours in figures.json.
 PAPER: dict[str, Any] = {
@@ -50,7 +56,7 @@ FILES = {"fig1": "fig1_outputs.png", "fig2": "fig2_errors_vs_horizon.png", "fig3
 MECHANISM = "affine_permuted"
 
 
-class FiguresError(RuntimeError):
+class FiguresError(AttackError, RuntimeError):
     """The figures cannot be produced (bad arguments, a session that failed, an unusable output folder)."""
 
 
@@ -62,33 +68,20 @@ def _progress(enabled: bool, done: int, total: int, what: str, start: float) -> 
               end="\n" if done == total else "", file=sys.stderr, flush=True)
 
 
+def _finite(value: float) -> float | None:
+    """``value``, or ``None`` when it is infinite (JSON has no inf; the count of unmatched
+    eigenvalues next to it says why, see attacks.metrics.eig_error)."""
+    return float(value) if np.isfinite(value) else None
+
+
 def _pairs(values: np.ndarray) -> list[list[float]]:
     """Complex values as ``[[re, im], …]`` (JSON has no complex numbers)."""
     return [[float(v.real), float(v.imag)] for v in np.asarray(values, dtype=complex).reshape(-1)]
 
 
-def _jsonable(value: Any) -> Any:
-    """``value`` with numpy scalars as Python numbers and NaN/inf as ``None`` (strict JSON)."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    if isinstance(value, int | np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return float(value) if np.isfinite(value) else None
-    return value
-
-
 # ----------------------------------------------------------------------------- sessions (Figures 1 and 4)
 def _session(N: int, steps: int, seed: int, domain_id: int, out: Path, model: PlantModel) -> tuple[dict, bool]:
     """Run (or reuse, if a finished session with the same N, K and mechanism is there) one session in ``out``."""
-    from mpc_privacy_attack.system.session import SessionConfig, run_session
-
     summary_path = out / "summary.json"
     if out.exists():
         try:
@@ -107,8 +100,6 @@ def _session(N: int, steps: int, seed: int, domain_id: int, out: Path, model: Pl
 
 def _from_bag(bag: Path) -> tuple[np.ndarray, dict | None]:
     """Outputs ``y (K, p)`` in step order and the last Theorem 6 estimate of a session bag."""
-    from mpc_privacy_attack.bag import read_session
-
     data = read_session(bag)
     if not data.states:
         raise FiguresError(f"{bag}: the bag holds no plant states")
@@ -173,6 +164,39 @@ def _at(sweep: dict[str, Any], key: str, N: int) -> Any:
     return sweep[key][sweep["N"].index(N)] if N in sweep["N"] else None
 
 
+# ----------------------------------------------------------------------------- result file
+def _num(value: Any, fmt: str = ".3f") -> str:
+    return "—" if value is None else format(value, fmt)
+
+
+def format_markdown(result: dict[str, Any]) -> str:
+    """The result file of ``make figures`` (``doc/results/figures.md``): a header with the date,
+    machine and git commit of the run, then each figure's headline numbers beside the paper's
+    (every plotted number is in ``figures.json``) and the PNG files."""
+    paper, cfg = result["paper"], result["config"]
+    f2, f3 = result["fig2"], result["fig3"]
+    lines = results_md.header("The paper's Figures 1–4, regenerated" + (" (quick)" if cfg.get("quick") else ""),
+                              result.get("environment"), "make figures")
+    lines += [f"{cfg['model']} ({cfg['scenario']} scenario), mechanism `{cfg['mechanism']}`, K = {cfg['steps']} "
+              f"steps per session, horizons {cfg['horizons']}, Theorem 4 sweep N = {cfg['sweep_horizons'][0]} … "
+              f"{cfg['sweep_horizons'][-1]}, keys seeded {cfg['seed']} + N.", "",
+              "| figure | ours | paper |", "|---|---|---|"]
+    rmse = result["fig1"]["rmse"]
+    lines.append("| 1: closed-loop RMSE e_N (ROS sessions) | " + ", ".join(f"e{N} = {_num(v)}" for N, v in rmse.items())
+                 + " | " + ", ".join(f"e{N} = {v}" for N, v in paper["rmse"].items()) + " |")
+    lines.append(f"| 2: ε_A, ε_B of Theorem 4 at N = {f2['at_N']} | {_num(f2['eps_A_at_N'])}, "
+                 f"{_num(f2['eps_B_at_N'])} | < {paper['eps_A_eps_B_below_at_N50']} |")
+    zeros = f3.get("zeros_rel_error_at_N") or []
+    lines.append(f"| 3: zero errors at N = {f3['at_N']} | " + ", ".join(_num(e) for e in zeros)
+                 + f" | < {paper['zeros_rel_error_below_at_N50']} |")
+    by_n = result["fig4"]["by_N"]
+    lines.append("| 4: Theorem 6 eigenvalue error | " + ", ".join(
+        f"N = {N}: {_num((v or {}).get('eig_rel_error'))}" for N, v in by_n.items()) + " | approximate |")
+    lines += ["", "Files (in the `--out` folder of the run): " + ", ".join(
+        f"`{Path(v).name}`" for v in result["files"].values()) + ", `figures.json`."]
+    return "\n".join(lines)
+
+
 # ----------------------------------------------------------------------------- entry point
 def run_figures(out: Path, *, quick: bool = False, progress: bool = True, scenario: str | None = None,
                 seed: int = 2026, domain_id: int | None = None) -> dict[str, Any]:
@@ -185,9 +209,8 @@ def run_figures(out: Path, *, quick: bool = False, progress: bool = True, scenar
     ``seed + N``. ``scenario`` (``authors`` by default, or ``paper``) is the closed-loop preset.
     """
     out = Path(out)
-    from mpc_privacy_cloud.ros.domains import resolve_domain_id
-
     domain = resolve_domain_id(domain_id)
+    machine = results_md.environment()  # date, CPU, cores, git commit of this run (for the markdown)
     out.mkdir(parents=True, exist_ok=True)
     model = load_model(None, scenario=scenario)
     horizons = QUICK_HORIZONS if quick else FIG1_HORIZONS
@@ -225,7 +248,9 @@ def run_figures(out: Path, *, quick: bool = False, progress: bool = True, scenar
         if t6 is not None:
             t6_by_N[N] = t6["eig"]
             entry["theorem6"] = {"instances_used": t6["instances_used"], "eig": _pairs(t6["eig"]),
-                                 "eig_rel_error": eig_error(true_eig, t6["eig"])}
+                                 # inf (a wrong number of eigenvalues) -> null + eig_unmatched (JSON has no inf)
+                                 "eig_rel_error": _finite(eig_error(true_eig, t6["eig"])),
+                                 "eig_unmatched": unmatched_count(true_eig, t6["eig"])}
         sessions[str(N)] = entry
         done += 1
 
@@ -272,8 +297,9 @@ def run_figures(out: Path, *, quick: bool = False, progress: bool = True, scenar
                  "by_N": {N: s["theorem6"] for N, s in sessions.items()}},
         "files": {k: str(v) for k, v in files.items()},
         "wall_time_s": time.perf_counter() - start,
+        "environment": machine,
     }
-    result = _jsonable(result)
+    result = results_md.jsonable(result)
     path = out / "figures.json"
     path.write_text(json.dumps(result, indent=1, allow_nan=False))
     # The returned summary leaves out the plotted trajectories (they are in figures.json).

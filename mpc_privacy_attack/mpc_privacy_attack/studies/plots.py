@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mpc_privacy_attack.attacks.metrics import match_values
 from mpc_privacy_attack.eigen_format import format_complex, format_eigenvalues
+from mpc_privacy_attack.errors import AttackError
 
 __all__ = [
     "PlotError",
@@ -42,7 +43,7 @@ _MARKERS = ("x", "+", "^", "s", "D", "v", "P", "*")
 _DPI = 150
 
 
-class PlotError(ValueError):
+class PlotError(AttackError, ValueError):
     """A figure cannot be drawn from the data given; the text says which argument is wrong."""
 
 

@@ -5,8 +5,8 @@ eq:gen_trans_param every ``k`` instances and calls per-instance keys "computatio
 inefficient". This module measures both sides in one run, without ROS:
 
 * **what the cloud recovers** — the live :class:`~mpc_privacy_attack.eavesdropper_core.EavesdropperCore` is fed
-  exactly what the cloud sees (structure, instances, its own answers; the dict views of
-  :mod:`mpc_privacy_attack.cloud_view`) and runs, per key epoch, the exact-spectrum attack
+  exactly what the cloud sees (structure, instances, its own answers; the protocol objects of
+  :mod:`mpc_privacy_cloud.protocol`) and runs, per key epoch, the exact-spectrum attack
   (:mod:`~mpc_privacy_attack.attacks.exact_spectrum`, after ``EXACT_SPECTRUM_INSTANCES`` = 3
   instances) and the Theorem 6 stream (thrm:iden_R_r_P_with_F, needs ``I ≥ n + 3`` instances of one
   key). An epoch counts as *broken* when an exact-spectrum estimate has the plant's ``n``
@@ -50,8 +50,9 @@ import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,13 +61,18 @@ from threadpoolctl import threadpool_limits
 from mpc_privacy_attack.attacks import AttackRefused
 from mpc_privacy_attack.attacks.exact_spectrum import ExactSpectrumError, exact_spectrum_attack
 from mpc_privacy_attack.attacks.metrics import eig_error
-from mpc_privacy_attack.eavesdropper_core import EavesdropperCore, Estimate, evaluate
+from mpc_privacy_attack.eavesdropper_core import Estimate, evaluate
+from mpc_privacy_attack.errors import AttackError
+from mpc_privacy_attack.studies import results as results_md
+from mpc_privacy_attack.system.pipeline import INSTANCE, CloudTraffic, EavesdropperTap, Pipeline
+from mpc_privacy_cloud.protocol import CloudAnswer, QPInstance, QPStructure
+from mpc_privacy_cloud.qp import DEFAULT_EPS
 from mpc_privacy_cloud.service import CloudService
 from mpc_privacy_plant.closed_loop import DenseMPCController
-from mpc_privacy_plant.mechanisms import make_mechanism
-from mpc_privacy_plant.mechanisms.dense import DenseMechanism, QPInstance, QPStructure, relative_error
+from mpc_privacy_plant.mechanisms.dense import DenseMechanism, relative_error
 from mpc_privacy_plant.mechanisms.refine import KKTPolisher
 from mpc_privacy_plant.models import PlantModel, load_model
+from mpc_privacy_plant.proxy_core import SOURCE_MPC, ProxyCore
 
 Array = NDArray[np.float64]
 
@@ -75,8 +81,10 @@ __all__ = [
     "QUICK_HORIZONS",
     "QUICK_STEPS",
     "RekeyStudyError",
+    "format_markdown",
     "format_table",
     "main",
+    "rekey_study",
     "run_rekey_study",
 ]
 
@@ -87,7 +95,7 @@ BROKEN_TOL = 1e-8
 #: The mechanism under study (the paper's strongest dense mechanism, eq:gen_trans_param).
 MECHANISM = "affine_permuted"
 #: Cloud tolerance (the CloudService default) and the tighter one of the certified plain reference.
-CLOUD_EPS = 1e-9
+CLOUD_EPS = DEFAULT_EPS
 REFERENCE_EPS = 1e-10
 #: Sizes of ``quick=True`` (a smoke test: N = 10 still satisfies Ho–Kalman's N ≥ 2n + 1 for n = 4).
 QUICK_HORIZONS = (10,)
@@ -97,7 +105,7 @@ FIXED_KEY = "inf"
 PLAIN = "plain"
 
 
-class RekeyStudyError(ValueError):
+class RekeyStudyError(AttackError, ValueError):
     """Bad study parameters (periods, horizons, steps)."""
 
 
@@ -128,15 +136,15 @@ class _EpochRecord:
 
 @dataclass
 class _Variant:
-    """One row: a mechanism, the cloud that solves for it, the eavesdropper that watches it."""
+    """One row: a proxy, the cloud that solves for it and the eavesdropper that watches it, joined
+    by the in-process :class:`~mpc_privacy_attack.system.pipeline.Pipeline`."""
 
     label: str
     period: int | None
-    mech: DenseMechanism
+    pipe: Pipeline
     N: int
     attacked: bool
-    cloud: CloudService = field(default_factory=lambda: CloudService(eps=CLOUD_EPS))
-    eve: EavesdropperCore = field(default_factory=EavesdropperCore)
+    eve: EavesdropperTap = field(default_factory=EavesdropperTap)
     proxy_s: dict[int, float] = field(default_factory=dict)  # step -> seconds (answered steps only)
     cloud_s: dict[int, float] = field(default_factory=dict)
     solve_s: dict[int, float] = field(default_factory=dict)
@@ -148,23 +156,34 @@ class _Variant:
     epochs: dict[int, _EpochRecord] = field(default_factory=dict)
     structure: QPStructure | None = None
 
+    def __post_init__(self) -> None:
+        if self.attacked:  # the curious cloud: exactly what it sees, after the proxy's decision
+            self.pipe.taps.append(self._watch)
+
+    @property
+    def mech(self) -> DenseMechanism:
+        """The proxy's mechanism (the study's mechanisms are all dense)."""
+        return _dense(self.pipe.proxy.mechanism)
+
     @property
     def total_s(self) -> dict[int, float]:
         """Proxy + cloud seconds per answered step."""
         return {k: p + self.cloud_s[k] for k, p in self.proxy_s.items()}
 
-
-def _structure_view(s: QPStructure, N: int) -> dict[str, Any]:
-    """The cloud's view of a structure (cloud_view.structure_view of the message)."""
-    empty = np.zeros((0, 0))
-    return {"epoch": s.epoch, "mechanism": s.mechanism, "horizon": N, "H": s.H, "G": s.G,
-            "F": empty if s.F is None else s.F, "O": empty if s.O is None else s.O,
-            "W": np.zeros(0) if s.W is None else s.W}
-
-
-def _instance_view(inst: QPInstance) -> dict[str, Any]:
-    """The cloud's view of an instance (cloud_view.instance_view)."""
-    return {"instance": inst.index, "epoch": inst.epoch, "f": inst.f, "e": inst.e, "x0": np.zeros(0)}
+    def _watch(self, traffic: CloudTraffic) -> None:
+        """The pipeline's tap: per key epoch, the instances seen and the estimates published."""
+        msg = traffic.message
+        if isinstance(msg, QPStructure):
+            self.structure = msg
+            self.epochs.setdefault(msg.epoch, _EpochRecord())
+            epoch = msg.epoch
+        elif isinstance(msg, QPInstance):
+            self.epochs[msg.epoch].instances += 1
+            epoch = msg.epoch
+        else:
+            assert isinstance(msg, CloudAnswer)
+            epoch = msg.key_epoch
+        _record_estimates(self, epoch, self.eve(traffic), self.pipe.proxy.model)
 
 
 def _record_estimates(v: _Variant, epoch: int, estimates: Sequence[Estimate], model: PlantModel) -> None:
@@ -186,7 +205,7 @@ def _probe(v: _Variant, rec: _EpochRecord, model: PlantModel) -> None:
         res = exact_spectrum_attack(v.structure.G, rec.probe_es, N=v.N)
     except AttackRefused as exc:
         rec.probe = exc.condition
-    except (ExactSpectrumError, ValueError, np.linalg.LinAlgError) as exc:
+    except (ExactSpectrumError, np.linalg.LinAlgError) as exc:  # refused data; a numpy ValueError is a bug
         rec.probe = type(exc).__name__
     else:
         eig = np.asarray(res.estimates["eigenvalues"])
@@ -196,48 +215,32 @@ def _probe(v: _Variant, rec: _EpochRecord, model: PlantModel) -> None:
 
 
 def _step(v: _Variant, k: int, x: Array, z_ref: Array | None, model: PlantModel) -> None:
-    """One MPC step of variant ``v`` at state ``x``: timed proxy and cloud work, then the eavesdropper."""
-    t0 = time.perf_counter()
-    inst = v.mech.instance(k, x)  # rekeys first when the epoch is used up
-    new_epoch = inst.epoch != v.cloud.key_epoch
-    structure = v.mech.structure() if new_epoch else None
-    t1 = time.perf_counter()
-    if structure is not None:
-        v.cloud.set_structure(structure.epoch, structure.H, structure.G)
-    t2 = time.perf_counter()
-    ans = v.cloud.solve(k, inst.epoch, inst.f, inst.e)
-    t3 = time.perf_counter()
-    rec = v.mech.recover(k, ans.zeta) if ans.ok else None
-    t4 = time.perf_counter()
-    if structure is not None:
-        v.adopt_s.append(t2 - t1)
-    if rec is None:
-        v.failures[f"cloud: {ans.status}"] += 1
+    """One MPC step of variant ``v`` at state ``x`` through its pipeline: the proxy's and the
+    cloud's times, the accuracy against ``z_ref``, the eavesdropper (a tap) and the offline probe."""
+    rec = v.pipe.step(k, x)  # the proxy rekeys first when the epoch is used up
+    ans, dec = rec.answer, rec.decision
+    if rec.structure_sent:
+        v.adopt_s.append(rec.adopt_s)
+    if not ans.ok:
+        v.failures[f"cloud: {ans.status.value}"] += 1
     else:
-        v.proxy_s[k] = (t1 - t0) + (t4 - t3)
-        v.cloud_s[k] = t3 - t1
-        v.solve_s[k] = t3 - t2
-        if rec.fallback:
+        v.proxy_s[k] = rec.proxy_s
+        v.cloud_s[k] = rec.cloud_s
+        v.solve_s[k] = rec.solve_s
+        if dec.local_fallback:
             v.failures["polish fell back"] += 1
-        if z_ref is not None:
-            v.accuracy.append(relative_error(rec.z, z_ref))
-            v.accuracy_raw.append(relative_error(rec.z_raw, z_ref))
+        if dec.source != SOURCE_MPC:
+            v.failures[f"proxy: {dec.reason.split(':')[0]}"] += 1
+        if z_ref is not None and dec.z is not None and dec.z_raw is not None:
+            v.accuracy.append(relative_error(dec.z, z_ref))
+            v.accuracy_raw.append(relative_error(dec.z_raw, z_ref))
     if not v.attacked:
         return
-    # The curious cloud: exactly what it sees, in the order it sees it (not part of the proxy's cost).
-    t5 = time.perf_counter()
-    if structure is not None:
-        v.structure = structure
-        v.epochs[structure.epoch] = _EpochRecord()
-        _record_estimates(v, structure.epoch, v.eve.on_structure(_structure_view(structure, v.N)), model)
+    v.eve_s.append(rec.taps_s)
+    inst = next(t.message for t in rec.traffic if t.kind == INSTANCE)
+    assert isinstance(inst, QPInstance)
     er = v.epochs[inst.epoch]
-    er.instances += 1
-    _record_estimates(v, inst.epoch, v.eve.on_instance(_instance_view(inst)), model)
-    if ans.ok:
-        sol = {"instance": k, "epoch": inst.epoch, "zeta": ans.zeta, "status": 0, "solve_time": ans.solve_time}
-        _record_estimates(v, inst.epoch, v.eve.on_solution(sol), model)
-    v.eve_s.append(time.perf_counter() - t5)
-    if er.probe is None:
+    if er.probe is None:  # offline, outside the timed eavesdropper
         assert inst.e is not None
         er.probe_es.append(inst.e)
         if len(er.probe_es) == min(2, v.period or 2):
@@ -305,6 +308,8 @@ def _summarise(v: _Variant, fixed: _Variant, plain: _Variant, model: PlantModel)
         out["attack"] = {
             "epochs_with_3_instances": len(eligible),
             "exact_spectrum_broken": len(broken),
+            # epochs with exact-spectrum answers none of which reached BROKEN_TOL (a wrong answer)
+            "exact_spectrum_wrong": sum(1 for e in epochs if e.exact_errors and e not in broken),
             "exact_spectrum_runs": sum(len(e.exact_errors) for e in epochs),
             "exact_spectrum_best_error": _finite_or_none(min(exact_best, default=None)),
             "exact_spectrum_worst_error_broken": _finite_or_none(
@@ -316,7 +321,7 @@ def _summarise(v: _Variant, fixed: _Variant, plain: _Variant, model: PlantModel)
             "theorem6_estimates": len(t6),
             "theorem6_epochs": sum(1 for e in epochs if e.theorem6_errors),
             "theorem6_best_error": _finite_or_none(min(t6, default=None)),
-            "refusals": sorted(v.eve.refusals),
+            "refusals": sorted(v.eve.core.refusals),
             "eavesdropper_ms": _dist_ms(v.eve_s),
         }
     return out
@@ -343,17 +348,24 @@ def _dense(mech: object) -> DenseMechanism:
     return mech
 
 
+def _pipeline(model: PlantModel, N: int, mechanism: str, period: int | None, seed: int) -> Pipeline:
+    """One row's pipeline: a proxy with the paper's keys renewed every ``period`` instances, mapping
+    answers back with the KKT polish on the plain problem (``local_polish``), and its own cloud."""
+    proxy = ProxyCore(model, N, mechanism, seed=seed, rekey_every=period, local_polish=True)
+    _dense(proxy.mechanism)
+    return Pipeline(proxy, CloudService(eps=CLOUD_EPS))
+
+
 def _run_horizon(model: PlantModel, N: int, periods: Sequence[int], steps: int, seed: int) -> dict[str, Any]:
     """All rows at horizon ``N``: the interleaved closed loop, then the summaries."""
     variants = [
-        _Variant(f"k={k}", int(k), _dense(make_mechanism(MECHANISM, model, N, rekey_every=int(k),
-                                                         seed=_seed_of(seed, N, i))), N, attacked=True)
+        _Variant(f"k={k}", int(k), _pipeline(model, N, MECHANISM, int(k), _seed_of(seed, N, i)), N, attacked=True)
         for i, k in enumerate(periods)
     ]
-    fixed = _Variant(FIXED_KEY, None, _dense(make_mechanism(MECHANISM, model, N, rekey_every=None,
-                                                            seed=_seed_of(seed, N, len(periods)))), N, attacked=True)
-    plain = _Variant(PLAIN, None, _dense(make_mechanism(PLAIN, model, N, seed=_seed_of(seed, N, len(periods) + 1))),
-                     N, attacked=False)
+    fixed = _Variant(FIXED_KEY, None, _pipeline(model, N, MECHANISM, None, _seed_of(seed, N, len(periods))), N,
+                     attacked=True)
+    plain = _Variant(PLAIN, None, _pipeline(model, N, PLAIN, None, _seed_of(seed, N, len(periods) + 1)), N,
+                     attacked=False)
     rows = [*variants, fixed, plain]
     mpc = model.dense(N)
     reference = DenseMPCController(model, N, eps=REFERENCE_EPS)
@@ -386,6 +398,84 @@ def _run_horizon(model: PlantModel, N: int, periods: Sequence[int], steps: int, 
     }
 
 
+def _excited_trajectory(model: Any, steps: int, rng: np.random.Generator) -> Array:
+    """States ``x_0 … x_{steps−1}`` of ``x⁺ = A x + B u`` from ``model.x0`` with ``u`` uniform in the bounds."""
+    lo = np.where(np.isfinite(model.u_min), model.u_min, -1.0)
+    hi = np.where(np.isfinite(model.u_max), model.u_max, 1.0)
+    X = np.empty((steps, model.n))
+    x = np.asarray(model.x0, dtype=np.float64)
+    for k in range(steps):
+        X[k] = x
+        x = model.A @ x + model.B @ rng.uniform(lo, hi)
+    return X
+
+
+# -- the attack alone per key epoch (moved from attacks/exact_spectrum.py, issue 13) -----------
+
+
+def _collect_bounds(epochs: dict[int, tuple[Array, list[Array]]], traffic: CloudTraffic) -> None:
+    """A pipeline tap: per key epoch, the structure's ``G̃`` and every instance's ``ẽ``."""
+    msg = traffic.message
+    if isinstance(msg, QPStructure):
+        epochs.setdefault(msg.epoch, (msg.G, []))
+    elif isinstance(msg, QPInstance) and msg.e is not None:
+        epochs[msg.epoch][1].append(msg.e)
+
+
+def rekey_study(model: Any, N: int, periods: Sequence[int] = (1, 2, 5, 10, 50), *, steps: int = 100,
+                seed: int | None = None, states: object = None,
+                distribution: Literal["paper", "orthogonal"] = "paper") -> list[dict[str, Any]]:
+    """Experiment of the remark "Time-varying transformation": the attack per key epoch.
+
+    For each rekey period ``K`` the proxy (``affine_permuted``, a fresh ``(R, r, P)`` every ``K``
+    instances; the in-process :class:`~mpc_privacy_attack.system.pipeline.Pipeline` with the
+    cloud) is fed ``states`` (``(steps, n)``; default: the
+    model excited by inputs uniform in its bounds from ``model.x0``); the attack runs on
+    every epoch's ``(G̃, ẽ_i)`` without the state dimension (the eavesdropper lacks it). Returns one
+    summary per period: ``period``, ``epochs``, ``broken`` (epochs whose spectrum was recovered:
+    eigenvalue error below :data:`BROKEN_TOL`, up to the global sign), ``wrong`` (answered with a
+    larger error, a wrong number of eigenvalues counting as infinite), ``max_eig_rel_error`` over
+    the broken ones and ``eig_rel_errors`` per epoch (``None``: refused, or infinite; ground truth
+    from ``model.A``, an evaluation quantity outside the cloud's view) and ``refusals`` (failed
+    condition → count). ``seed`` makes keys and excitation
+    reproducible; ``None`` draws them from OS entropy.
+    """
+    rng = np.random.default_rng(seed)
+    X = _excited_trajectory(model, steps, rng) if states is None else np.asarray(states, dtype=np.float64)
+    lam = np.linalg.eigvals(model.A)
+    out: list[dict[str, Any]] = []
+    for K in periods:
+        proxy = ProxyCore(model, N, "affine_permuted", distribution=distribution,
+                          seed=None if seed is None else int(rng.integers(2**31)), rekey_every=int(K))
+        epochs: dict[int, tuple[Array, list[Array]]] = {}  # epoch -> (G̃, [ẽ_i]): what the cloud saw
+        pipe = Pipeline(proxy, taps=[partial(_collect_bounds, epochs)])
+        for k, x in enumerate(X):
+            pipe.step(k, x)  # the states are the excitation's, not the loop's: the inputs are not applied
+        broken, wrong, worst = 0, 0, 0.0
+        errors: list[float | None] = []  # per epoch: its error, None when refused or infinite
+        refusals: Counter[str] = Counter()
+        for G_t, es in epochs.values():
+            try:
+                # no n: the eavesdropper does not know the state dimension (issue 16)
+                res = exact_spectrum_attack(G_t, es, N=N)
+            except AttackRefused as exc:
+                refusals[exc.condition] += 1
+                errors.append(None)
+                continue
+            eig = res.estimates["eigenvalues"]
+            err = min(eig_error(lam, eig), eig_error(lam, -eig))  # inf for a wrong number of eigenvalues
+            errors.append(_finite_or_none(err))
+            if err < BROKEN_TOL:  # scored by its error, not by "not refused"
+                broken += 1
+                worst = max(worst, err)
+            else:
+                wrong += 1
+        out.append({"period": int(K), "epochs": len(epochs), "broken": broken, "wrong": wrong,
+                    "max_eig_rel_error": worst if broken else None, "eig_rel_errors": errors,
+                    "refusals": dict(refusals)})
+    return out
+
+
 def run_rekey_study(*, periods: Sequence[int] = (1, 2, 5, 10, 50), horizons: Sequence[int] = (20, 50),
                     steps: int = 200, seed: int = 0, quick: bool = False) -> dict[str, Any]:
     """Measure, per horizon ``N`` and rekey period ``k``, what the cloud recovers and what the proxy pays.
@@ -397,8 +487,9 @@ def run_rekey_study(*, periods: Sequence[int] = (1, 2, 5, 10, 50), horizons: Seq
     ``seed``: keys are drawn reproducibly from it. ``quick``: smoke-test sizes, horizons
     :data:`QUICK_HORIZONS` and at most :data:`QUICK_STEPS` steps (the periods are kept).
 
-    Returns a JSON-serialisable dict: ``config``, ``environment`` (BLAS limited, load average)
-    and ``horizons`` — per ``N`` a list of ``rows`` (see :func:`_summarise`: epochs, attack
+    Returns a JSON-serialisable dict: ``config``, ``environment`` (BLAS limited, load average,
+    ``machine``: :func:`mpc_privacy_attack.studies.results.environment`) and ``horizons`` — per
+    ``N`` a list of ``rows`` (see :func:`_summarise`: epochs, attack
     outcome, proxy / rekey / cloud milliseconds as median, p95, mean, max; paired per-step cost
     ratios against the fixed key and the plain mechanism; the solution accuracy).
     """
@@ -413,6 +504,7 @@ def run_rekey_study(*, periods: Sequence[int] = (1, 2, 5, 10, 50), horizons: Seq
     if int(steps) < 3:
         raise RekeyStudyError(f"steps must be >= 3 (the exact-spectrum attack waits for 3), got {steps}")
     model = load_model()
+    machine = results_md.environment()  # date, CPU, cores, git commit of this run (for the markdown)
     t0 = time.perf_counter()
     load_before = os.getloadavg()
     with _single_threaded_blas() as blas:
@@ -425,7 +517,7 @@ def run_rekey_study(*, periods: Sequence[int] = (1, 2, 5, 10, 50), horizons: Seq
                    "cloud_eps": CLOUD_EPS, "reference_eps": REFERENCE_EPS},
         "environment": {"blas_single_threaded": limited, "loadavg_before": list(load_before),
                         "loadavg_after": list(os.getloadavg()), "cpu_count": os.cpu_count(),
-                        "seconds": time.perf_counter() - t0},
+                        "seconds": time.perf_counter() - t0, "machine": machine},
         "horizons": results,
     }
 
@@ -490,18 +582,16 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
+def format_markdown(result: dict[str, Any]) -> str:
+    """The result file of ``make rekey-study`` (``doc/results/rekey-study.md``): a header with the
+    date, machine and git commit of the run, then :func:`format_table`."""
+    cfg = result["config"]
+    lines = results_md.header("Rekey study: what time-varying keys defend, and what they cost",
+                              result.get("environment", {}).get("machine"), "make rekey-study")
+    lines += [f"Periods {cfg['periods']}, horizons {cfg['horizons']}, {cfg['steps']} steps, seed {cfg['seed']}"
+              f"{' (quick)' if cfg.get('quick') else ''}; mechanism `{cfg['mechanism']}`; every row runs through "
+              "the in-process pipeline (proxy core → cloud service → eavesdropper tap).", "", format_table(result)]
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -514,6 +604,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=200, help="closed-loop steps per horizon")
     ap.add_argument("--seed", type=int, default=0, help="seed of the keys")
     ap.add_argument("--quick", action="store_true", help=f"smoke test: N = {QUICK_HORIZONS}, ≤ {QUICK_STEPS} steps")
+    ap.add_argument("--markdown", type=Path, default=None,
+                    help="also write the result file (date, machine, commit, table) here")
     args = ap.parse_args(argv)
     try:
         result = run_rekey_study(periods=args.periods, horizons=args.horizons, steps=args.steps, seed=args.seed,
@@ -523,8 +615,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_table(result))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(_json_safe(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        args.out.write_text(json.dumps(results_md.jsonable(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")
         print(f"\nwritten {args.out}")
+    if args.markdown is not None:
+        results_md.write(args.markdown, format_markdown(results_md.jsonable(result)))
+        print(f"written {args.markdown}")
     return 0
 
 

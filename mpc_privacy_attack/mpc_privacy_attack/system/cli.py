@@ -2,10 +2,14 @@
 
   mpc-privacy session  [--model FILE] [--scenario authors|paper] [--mechanism NAME] [--rekey-every K]
                        [--horizon N] [--steps K] [--seed S] [--solver clarabel|daqp] --out DIR
-  mpc-privacy analyze  BAG --out DIR [--truth FILE|default]
+  mpc-privacy analyze  BAG [BAG ...] --out DIR [--truth FILE|default]
   mpc-privacy figures  --out DIR [--quick]
   mpc-privacy bench    --out FILE [--quick]
   mpc-privacy rekey-study --out FILE [--quick]
+  mpc-privacy certs    --out DIR [--hosts NAME[=IP],...] [--days D] [--keep-ca-key]
+  mpc-privacy link-profile --role relay|cloud|eavesdropper|recorder --certs DIR --host NAME
+                       --cloud-address IP --out FILE
+  mpc-privacy study    SPEC.yaml --out DIR [--scheduler ADDRESS | --workers W | --serial] [--retry-failed]
 
 Every command that starts ROS nodes confines DDS discovery to this host
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set otherwise) and takes its DDS domain from
@@ -37,14 +41,16 @@ def _session(args: argparse.Namespace) -> int:
     config = SessionConfig(model_file=args.model, scenario=args.scenario, mechanism=args.mechanism,
                            horizon=args.horizon, steps=args.steps, seed=args.seed, rekey_every=args.rekey_every,
                            key_distribution=args.keys, domain_id=args.domain_id, cloud=not args.external_cloud,
-                           cloud_solver=args.solver)
+                           cloud_solver=args.solver, cloud_domain_id=args.cloud_domain_id,
+                           single_domain=args.single_domain, executor=args.executor)
     out = Path(args.out)
     if (out / "bag").exists():
         print(f"mpc-privacy: {out / 'bag'} exists; choose another --out", file=sys.stderr)
         return 2
     print(f"session: {config.mechanism}, N = {config.horizon}, K = {config.steps} -> {out}", file=sys.stderr)
     summary = run_session(config, out)
-    print(f"session: DDS domain {summary.get('domain_id')}", file=sys.stderr)
+    print(f"session: DDS domains: plant {summary.get('domain_id')}, cloud {summary.get('cloud_domain_id')}",
+          file=sys.stderr)
     if summary.get("callback_errors"):  # exceptions guarded() caught: {node: {topic: {type: count}}}
         print(f"mpc-privacy: WARNING: callbacks raised exceptions: {json.dumps(summary['callback_errors'])}",
               file=sys.stderr)
@@ -57,8 +63,10 @@ def _session(args: argparse.Namespace) -> int:
         from mpc_privacy_attack.eigen_format import format_eigenvalues
 
         err = attack.get("eig_rel_error")
+        unmatched = attack.get("eig_unmatched") or 0
+        shown = f"inf ({unmatched} eigenvalues unmatched)" if unmatched else ("n/a" if err is None else f"{err:.2e}")
         print(f"the cloud learned: {attack['name']} after {attack['instances_used']} instances, "
-              f"eigenvalue error {'n/a' if err is None else f'{err:.2e}'}")
+              f"eigenvalue error {shown}")
         print(f"  estimated spectrum: {format_eigenvalues(attack.get('eig_est') or [], sort=True)}")
         print(f"  true spectrum:      {format_eigenvalues(attack.get('eig_true') or [], sort=True)}")
     print(f"summary: {out / 'summary.json'}\nbag:     {out / 'bag'}\nfigures: {out / 'analysis'}")
@@ -74,7 +82,8 @@ def _analyze(args: argparse.Namespace) -> int:
         truth = None
         if args.truth:
             truth = load_model(None if args.truth == "default" else args.truth)
-        report = analyze_bag(Path(args.bag), Path(args.out), truth=truth)
+        bags = [Path(b) for b in args.bag]
+        report = analyze_bag(bags[0] if len(bags) == 1 else bags, Path(args.out), truth=truth)
     except (BagError, ModelFileError) as exc:
         print(f"mpc-privacy analyze: {exc}", file=sys.stderr)
         return 2
@@ -103,7 +112,8 @@ def figures_summary(result: dict) -> str:
     lines.append(f"3 zero errors at N = {f3['at_N']} | " + ", ".join(f"{e:.3f}" for e in f3["zeros_rel_error_at_N"])
                  + f" | < {paper['zeros_rel_error_below_at_N50']}")
     lines.append("4 Theorem 6 eigenvalue error | " + ", ".join(
-        f"N = {N}: {v['eig_rel_error']:.3f}" for N, v in result["fig4"]["by_N"].items()) + " | approximate")
+        f"N = {N}: " + ("inf" if v["eig_rel_error"] is None else f"{v['eig_rel_error']:.3f}")
+        for N, v in result["fig4"]["by_N"].items()) + " | approximate")
     lines.append("files: " + ", ".join(str(p) for p in result["files"].values()))
     return "\n".join(lines)
 
@@ -149,12 +159,23 @@ def build_parser() -> argparse.ArgumentParser:
     _domain_flag(s)
     s.add_argument("--solver", default="clarabel", choices=("clarabel", "daqp"),
                    help="the cloud's QP back-end (default: clarabel; daqp needs a positive definite H)")
+    s.add_argument("--cloud-domain-id", type=int, default=None,
+                   help="DDS domain of the cloud side: the proxy's cloud-facing node, cloud, eavesdropper, "
+                        "cloud-side recorder (default: a free domain other than the plant's); --domain-id is "
+                        "the plant side's (plant, proxy, plant-side recorder; never leaves this host)")
+    s.add_argument("--single-domain", action="store_true",
+                   help="every node on the --domain-id domain (no boundary: the layout before issue 14)")
+    s.add_argument("--executor", default=None, choices=("events", "single"),
+                   help="rclpy executor of the session: rclpy.experimental.EventsExecutor or "
+                        "SingleThreadedExecutor (default: $MPC_PRIVACY_EXECUTOR, else events)")
     s.add_argument("--external-cloud", action="store_true",
-                   help="do not start a cloud node: one runs elsewhere on the same domain")
+                   help="do not start a cloud node: one runs elsewhere on the cloud domain")
     s.add_argument("--out", required=True)
     s.set_defaults(func=_session)
     a = sub.add_parser("analyze", help="run every applicable attack on a recorded session")
-    a.add_argument("bag")
+    a.add_argument("bag", nargs="+", help="a bag, a session's bag directory (plant/ and cloud/), or the "
+                                          "cloud-side and the plant-side bag (the plant-side one is the truth of "
+                                          "the loop)")
     a.add_argument("--out", required=True)
     a.add_argument("--truth", default=None, help="ground-truth model file for the errors ('default' = built-in)")
     a.set_defaults(func=_analyze)
@@ -172,6 +193,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True)
     r.add_argument("--quick", action="store_true")
     r.set_defaults(func=_rekey_study)
+    from mpc_privacy_attack.studies.study import add_parser as add_study_parser
+
+    add_study_parser(sub)  # mpc-privacy study SPEC.yaml --out DIR [--scheduler ADDRESS] (issue 19)
+    from mpc_privacy_attack.system.certs import add_certs_parser, add_link_profile_parser
+
+    add_certs_parser(sub)  # mpc-privacy certs --out DIR --hosts plant,cloud (issue 14: the cloud link's TLS)
+    add_link_profile_parser(sub)  # mpc-privacy link-profile --role R --certs DIR --host H --cloud-address IP --out F
     return parser
 
 

@@ -1,13 +1,23 @@
 """``mpc-privacy session``: every node of the system in one process on one executor.
 
-Plant (lockstep), proxy, cloud, eavesdropper and recorder run on one ``SingleThreadedExecutor``
-in their own rclpy context, on a DDS domain of their own and with discovery confined to this host.
-The session writes the bag to ``OUT/bag`` and ``OUT/summary.json`` (keys listed in design.md).
+Plant (lockstep), proxy, cloud, eavesdropper and recorder run on one executor (``EventsExecutor``,
+or ``SingleThreadedExecutor`` with ``executor="single"``, see :func:`~mpc_privacy_cloud.ros.main.make_executor`)
+on two DDS domains of their own (issue 14), each in its own rclpy context:
+
+* the *plant domain* (``--domain-id``): plant, the proxy, the plant-side recorder (``OUT/bag/plant``:
+  states and inputs, the ground truth); discovery ``LOCALHOST`` and no static peer, always;
+* the *cloud domain* (``--cloud-domain-id``): the proxy's cloud-facing node, the cloud, the
+  eavesdropper, the cloud-side recorder (``OUT/bag/cloud``: exactly what the cloud saw); discovery
+  from the environment (``ROS_AUTOMATIC_DISCOVERY_RANGE``, ``ROS_STATIC_PEERS``; LOCALHOST unless set).
+
+``single_domain=True`` puts everything on the plant domain, with one recorder writing ``OUT/bag``
+(the layout before issue 14; the bench compares both). ``OUT/summary.json``: keys listed in design.md.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -18,8 +28,15 @@ from typing import Any
 import numpy as np
 
 from mpc_privacy_cloud.ros import topics
-from mpc_privacy_cloud.ros.domains import resolve_domain_id
-from mpc_privacy_cloud.ros.main import callback_error_counts, callbacks_run, confine_discovery
+from mpc_privacy_cloud.ros.domains import (
+    PEERS_ENV,
+    confine_transport,
+    init_context,
+    plant_context,
+    resolve_domain_id,
+    resolve_domain_pair,
+)
+from mpc_privacy_cloud.ros.main import callback_error_counts, callbacks_run, confine_discovery, make_executor
 from mpc_privacy_plant.models import PlantModel, load_model
 
 
@@ -38,12 +55,15 @@ class SessionConfig:
     record: bool = True
     eavesdrop: bool = True
     cloud: bool = True  # False: the cloud runs elsewhere (another process or host) on the same domain
-    domain_id: int | None = None
+    domain_id: int | None = None  # the plant domain (issue 14)
+    cloud_domain_id: int | None = None  # the cloud domain (None: a free one other than the plant's)
+    single_domain: bool = False  # True: every node on the plant domain (no boundary; for comparison)
     timeout: float = 600.0
     progress: bool = True
     solution_timeout: float = 2.0
     cloud_time_budget: float = 0.0
     cloud_solver: str = "clarabel"  # the cloud node's ``solver`` parameter: clarabel | daqp
+    executor: str | None = None  # events | single (None: $MPC_PRIVACY_EXECUTOR, else events), issue 17
     # Fault injection (issue 7): a fraction of instances lost on the way to the cloud; a cloud
     # outage over [start, stop) steps (node destroyed, then a fresh one started); the
     # eavesdropper and recorder joining at a later step.
@@ -79,13 +99,14 @@ SETTLE_TIMEOUT = 30.0
 
 def _spin_until_quiet(executor: Any, nodes: list[Any], *, quiet: float, timeout: float) -> None:
     """Spin until no :func:`~mpc_privacy_cloud.ros.main.guarded` callback of ``nodes`` has run for
-    ``quiet`` seconds, or ``timeout`` seconds have passed."""
+    ``quiet`` seconds and no node is ``busy`` (the eavesdropper's attack thread), or ``timeout``
+    seconds have passed."""
     deadline = time.perf_counter() + timeout
     last, since = callbacks_run(nodes), time.perf_counter()
     while time.perf_counter() < deadline:
         executor.spin_once(timeout_sec=0.02)
         now, count = time.perf_counter(), callbacks_run(nodes)
-        if count != last:
+        if count != last or any(getattr(node, "busy", False) for node in nodes):
             last, since = count, now
         elif now - since >= quiet:
             return
@@ -99,16 +120,22 @@ def _percentiles(values: list[float], scale: float = 1e3) -> dict[str, float | N
 
 
 def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | None = None,
-                observer: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+                observer: Callable[[dict[str, Any]], None] | None = None,
+                before_start: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run one session and return its summary (also written to ``out/summary.json``).
 
     ``observer`` (tests, benchmarks) is called with the nodes by name after the run, before
-    they are destroyed.
+    they are destroyed; ``before_start`` with the plant, proxy and cloud once the session's own
+    nodes have matched, before step 0 (a test waits there for nodes of other processes to match).
     """
     confine_discovery()
+    if not os.environ.get(PEERS_ENV):  # one host: every participant of the process on loopback (issue 14)
+        confine_transport()
+    else:
+        print(f"session: WARNING: {PEERS_ENV} is set: the process keeps its network transport for the cloud "
+              "side, so the plant domain is reachable from those peers; across hosts run the proxy with the "
+              "relay (mpc_privacy_plant relay) instead", file=sys.stderr)
     import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
 
     from mpc_privacy_cloud.cloud_node import CloudNode
     from mpc_privacy_plant.plant_node import PlantNode
@@ -117,10 +144,13 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     model = model or load_model(config.model_file, scenario=config.scenario)
-    domain_id = resolve_domain_id(config.domain_id)  # --domain-id, else ROS_DOMAIN_ID, else a free one
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
-    executor = SingleThreadedExecutor(context=ctx)
+    if config.single_domain:
+        domain_id, cloud_domain_id = resolve_domain_id(config.domain_id), None
+    else:  # --domain-id / ROS_DOMAIN_ID / a free one; --cloud-domain-id / another free one
+        domain_id, cloud_domain_id = resolve_domain_pair(config.domain_id, config.cloud_domain_id)
+    ctx = plant_context(domain_id)
+    cloud_ctx = ctx if cloud_domain_id is None else init_context(cloud_domain_id)
+    executor = make_executor(config.executor, context=ctx)  # spins the nodes of both contexts
     nodes: list[Any] = []
     try:
         from rclpy.parameter import Parameter
@@ -130,29 +160,34 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
 
         plant = PlantNode(model=model, context=ctx, autostart=False, parameter_overrides=params(
             steps=config.steps, mode="lockstep", deadline=max(2.0, 4 * config.solution_timeout)))
-        proxy = ProxyNode(model=model, seed=config.seed, context=ctx, parameter_overrides=params(
+        proxy = ProxyNode(model=model, seed=config.seed, context=ctx, cloud_context=cloud_ctx,
+                          parameter_overrides=params(
             horizon=config.horizon, mechanism=config.mechanism, key_distribution=config.key_distribution,
             rekey_every=config.rekey_every or 0, solution_timeout=config.solution_timeout))
 
         def make_cloud() -> CloudNode:
-            return CloudNode(context=ctx, parameter_overrides=params(
+            return CloudNode(context=cloud_ctx, parameter_overrides=params(
                 drop_fraction=config.drop_fraction, drop_seed=config.drop_seed,
                 time_budget=config.cloud_time_budget, solver=config.cloud_solver))
 
         cloud = make_cloud() if config.cloud else None
         clouds = [cloud] if cloud is not None else []
         nodes += [n for n in (plant, proxy, cloud) if n is not None]
-        observers: dict[str, Any] = {"recorder": None, "eavesdropper": None}
+        observers: dict[str, Any] = {"recorder": None, "cloud_recorder": None, "eavesdropper": None}
 
         def join_observers() -> None:
             if config.record:
                 from mpc_privacy_attack.recorder_node import RecorderNode
 
-                observers["recorder"] = RecorderNode(context=ctx, bag_path=out / "bag")
+                if cloud_domain_id is None:
+                    observers["recorder"] = RecorderNode(context=ctx, bag_path=out / "bag")
+                else:  # OUT/bag/plant: the ground truth; OUT/bag/cloud: what the cloud saw
+                    observers["recorder"] = RecorderNode(context=ctx, bag_path=out / "bag", side="plant")
+                    observers["cloud_recorder"] = RecorderNode(context=cloud_ctx, bag_path=out / "bag", side="cloud")
             if config.eavesdrop:
                 from mpc_privacy_attack.eavesdropper_node import EavesdropperNode
 
-                observers["eavesdropper"] = EavesdropperNode(context=ctx)
+                observers["eavesdropper"] = EavesdropperNode(context=cloud_ctx)
             for node in observers.values():
                 if node is not None:
                     nodes.append(node)
@@ -162,7 +197,9 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
             executor.add_node(node)
         if config.late_join_step <= 0:
             join_observers()
-        _wait_for_discovery(executor, [n for n in nodes if n is not plant], timeout=30.0)
+        _wait_for_discovery(executor, [n for n in nodes if n is not plant] + proxy.gateway_nodes[1:], timeout=30.0)
+        if before_start is not None:
+            before_start({"plant": plant, "proxy": proxy, "cloud": cloud})
         plant.start()
         start = time.perf_counter()
         last_report = 0
@@ -195,11 +232,13 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
             print(f"\r  step {plant.sim.k}/{config.steps}", file=sys.stderr)
         wall = time.perf_counter() - start
         recorder, eavesdropper = observers["recorder"], observers["eavesdropper"]
-        summary = build_summary(config, model, plant, proxy, clouds, eavesdropper, wall, recorder=recorder)
+        summary = build_summary(config, model, plant, proxy, clouds, eavesdropper, wall, recorder=recorder,
+                                cloud_recorder=observers["cloud_recorder"])
         summary["domain_id"] = domain_id
+        summary["cloud_domain_id"] = cloud_domain_id if cloud_domain_id is not None else domain_id
         if observer is not None:
             observer({"plant": plant, "proxy": proxy, "cloud": cloud, "clouds": clouds, "recorder": recorder,
-                      "eavesdropper": eavesdropper})
+                      "cloud_recorder": observers["cloud_recorder"], "eavesdropper": eavesdropper})
     finally:
         for node in nodes:
             close = getattr(node, "close", None)
@@ -208,6 +247,8 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
         executor.shutdown()
         for node in nodes:
             node.destroy_node()
+        if cloud_ctx is not ctx:
+            rclpy.shutdown(context=cloud_ctx)
         rclpy.shutdown(context=ctx)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
@@ -234,7 +275,7 @@ def accuracy(model: PlantModel, N: int, states: list[np.ndarray], decisions: lis
     solve is DAQP at the cloud's default settings (eps 1e−9) on the plain problem of every
     answered state, one workspace reused (as a local controller would run it).
     """
-    from mpc_privacy_cloud.qp import make_qp_solver
+    from mpc_privacy_cloud.qp import DEFAULT_EPS, make_qp_solver
     from mpc_privacy_plant.certificate_study import ReferenceError, reference_solution
     from mpc_privacy_plant.mechanisms import relative_error
 
@@ -264,7 +305,7 @@ def accuracy(model: PlantModel, N: int, states: list[np.ndarray], decisions: lis
             sol.append(relative_error(d.z, ref))
         if d.z_raw is not None and np.size(d.z_raw) == ref.size:
             cloud.append(relative_error(d.z_raw, ref) if np.isfinite(d.z_raw).all() else float("inf"))
-    local = make_qp_solver("daqp", mpc.H, mpc.G, eps=1e-9)
+    local = make_qp_solver("daqp", mpc.H, mpc.G, eps=DEFAULT_EPS)
     times = []
     for q, e in pairs:
         t0 = time.perf_counter()
@@ -274,7 +315,8 @@ def accuracy(model: PlantModel, N: int, states: list[np.ndarray], decisions: lis
 
 
 def build_summary(config: SessionConfig, model: PlantModel, plant: Any, proxy: Any, clouds: list[Any],
-                  eavesdropper: Any, wall: float, *, recorder: Any = None) -> dict[str, Any]:
+                  eavesdropper: Any, wall: float, *, recorder: Any = None,
+                  cloud_recorder: Any = None) -> dict[str, Any]:
     """The summary.json of design.md from the nodes' records.
 
     ``callback_errors`` is ``{node: {topic: {exception type: count}}}`` of every exception a
@@ -329,7 +371,7 @@ def build_summary(config: SessionConfig, model: PlantModel, plant: Any, proxy: A
         "rejections": dict(proxy.core.counters.rejections),
         "wall_time_s": wall,
         "callback_errors": callback_error_counts(
-            [n for n in (plant, proxy, *clouds, eavesdropper, recorder) if n is not None]),
+            [n for n in (plant, proxy, *clouds, eavesdropper, recorder, cloud_recorder) if n is not None]),
     }
     summary["attack"] = eavesdropper.summary(model) if eavesdropper is not None else None
     return summary

@@ -41,6 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc_privacy_cloud.errors import MPCError
+
 Array = NDArray[np.float64]
 
 __all__ = [
@@ -54,7 +56,7 @@ __all__ = [
 def _as2d(a: object, name: str) -> Array:
     out = np.atleast_2d(np.asarray(a, dtype=np.float64))
     if out.ndim != 2:
-        raise ValueError(f"{name} must be a matrix, got an array of shape {out.shape}")
+        raise MPCError(f"{name} must be a matrix, got an array of shape {out.shape}")
     return out
 
 
@@ -175,9 +177,9 @@ def _bound_vector(value: object, size: int, name: str, default: float) -> Array:
     if vec.size == 1:
         vec = np.full(size, float(vec[0]))
     if vec.size != size:
-        raise ValueError(f"{name} must have {size} entries, got {vec.size}")
+        raise MPCError(f"{name} must have {size} entries, got {vec.size}")
     if np.isnan(vec).any():
-        raise ValueError(f"{name} contains NaN")
+        raise MPCError(f"{name} contains NaN")
     return vec
 
 
@@ -220,18 +222,23 @@ def build_dense_mpc(
         Optional stage cross weight ``(n, m)``: cost term ``2 x_kᵀ S u_k``.
     Ex, Eu, Cy:
         Optional constraint maps, see the module docstring.
+
+    Raises
+    ------
+    MPCError
+        Inconsistent shapes, ``N < 1`` or NaN bounds (a ``ValueError`` as well).
     """
     A_ = _as2d(A, "A")
     B_ = _as2d(B, "B")
     C_ = _as2d(C, "C")
     n, m, p = A_.shape[0], B_.shape[1], C_.shape[0]
     if N < 1:
-        raise ValueError(f"horizon N must be >= 1, got {N}")
+        raise MPCError(f"horizon N must be >= 1, got {N}")
     Q_, R_, P_ = _as2d(Q, "Q"), _as2d(R, "R"), _as2d(P, "P")
     for name, mat, shape in (("A", A_, (n, n)), ("B", B_, (n, m)), ("C", C_, (p, n)),
                              ("Q", Q_, (n, n)), ("R", R_, (m, m)), ("P", P_, (n, n))):
         if mat.shape != shape:
-            raise ValueError(f"{name} must have shape {shape}, got {mat.shape}")
+            raise MPCError(f"{name} must have shape {shape}, got {mat.shape}")
 
     S_cal, T_cal, S0, T0 = prediction_matrices(A_, B_, N)
     R_cal: Array = np.kron(np.eye(N), R_).astype(np.float64)
@@ -244,7 +251,7 @@ def build_dense_mpc(
     if S is not None:
         S_ = _as2d(S, "S")
         if S_.shape != (n, m):
-            raise ValueError(f"S must have shape {(n, m)}, got {S_.shape}")
+            raise MPCError(f"S must have shape {(n, m)}, got {S_.shape}")
         IS = np.kron(np.eye(N), S_)
         cross = S0.T @ IS
         H = H + 2.0 * (cross + cross.T)
@@ -260,14 +267,14 @@ def build_dense_mpc(
         Eu_ = _as2d(Eu, "Eu") if Eu is not None else np.zeros((_as2d(Ex, "Ex").shape[0], m))
         Ex_ = _as2d(Ex, "Ex") if Ex is not None else np.zeros((Eu_.shape[0], n))
         if Ex_.shape[1] != n or Eu_.shape[1] != m or Ex_.shape[0] != Eu_.shape[0]:
-            raise ValueError("Ex must be (q, n) and Eu (q, m) with the same q")
+            raise MPCError("Ex must be (q, n) and Eu (q, m) with the same q")
         q_u = Ex_.shape[0]
         IEx = np.kron(np.eye(N), Ex_)
         Gu = IEx @ S0 + np.kron(np.eye(N), Eu_)
         Ou = -(IEx @ T0)
     Cy_ = C_ if Cy is None else _as2d(Cy, "Cy")
     if Cy_.shape[1] != n:
-        raise ValueError(f"Cy must have {n} columns, got {Cy_.shape[1]}")
+        raise MPCError(f"Cy must have {n} columns, got {Cy_.shape[1]}")
     q_y = Cy_.shape[0]
     ICy = np.kron(np.eye(N), Cy_)
     G_cal = ICy @ S_cal

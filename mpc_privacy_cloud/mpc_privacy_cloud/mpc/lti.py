@@ -16,6 +16,8 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike, NDArray
 
+from mpc_privacy_cloud.errors import LTIError  # defined with the project's other errors
+
 __all__ = [
     "PBH_RTOL",
     "LTIError",
@@ -37,10 +39,6 @@ PBH_RTOL = 1e-7
 # A generalised eigenvalue α/β of the Rosenbrock pencil is "infinite" when
 # |β| is at rounding level: |α/β| above max(1, ‖M‖)/sqrt(eps) (≈ 6.7e7·‖M‖).
 _ZERO_MAX_FACTOR = 1.0 / np.sqrt(np.finfo(float).eps)
-
-
-class LTIError(ValueError):
-    """Inconsistent system matrices (shapes, non-finite entries, non-square system)."""
 
 
 def _mat(a: ArrayLike, name: str) -> Array:

@@ -13,7 +13,8 @@ transformed input sequence ``ũ``. One handshake format covers every variant of 
   ``y_lo ≤ C_y x̃ + c_y0 ≤ y_hi`` (k = 1 … N): eq:classic_u_cons / eq:classic_y_cons as constraint maps.
 
 ``Z(x̃)`` lists the monomials of degree 2 … ``degree`` (:func:`monomials`; empty for
-``degree ≤ 1``). The cloud uses nothing but the handshake:
+``degree ≤ 1``). The handshake, the instance and the solution are the protocol's
+(:mod:`mpc_privacy_cloud.protocol`). The cloud uses nothing but the handshake:
 
 1. a polynomial term is removed by the input change ``v = ũ + K Z(x̃)`` with ``K = B̃⁺E_z``
    (possible because ``E_z`` lies in the range of ``B̃``, as the Remark "Polynomial form" notes);
@@ -26,25 +27,23 @@ No rclpy import.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import combinations_with_replacement
 
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc_privacy_cloud.errors import SeparateMPCError  # defined with the project's other errors
 from mpc_privacy_cloud.mpc.dense import DenseMPC, build_dense_mpc
-from mpc_privacy_cloud.qp import ClarabelQPSolver, QPStatus
+from mpc_privacy_cloud.protocol import SeparateHandshake, SeparateInstance, SeparateSolution
+from mpc_privacy_cloud.qp import DEFAULT_EPS, QPStatus, check_hessian, make_qp_solver
 from mpc_privacy_cloud.qp.refine import CloudRefineError, CloudRefiner
 
 Array = NDArray[np.float64]
 
 __all__ = [
     "SeparateCloudMPC",
-    "SeparateHandshake",
-    "SeparateInstance",
     "SeparateMPCError",
-    "SeparateSolution",
     "monomial_indices",
     "monomials",
 ]
@@ -54,10 +53,6 @@ __all__ = [
 # (entries up to 1e3, cond up to 1e6) leave about 1e-16 · 1e6 · few relative, so 1e-7
 # accepts rounding and rejects a genuinely non-reducible handshake.
 REDUCTION_RTOL = 1e-7
-
-
-class SeparateMPCError(ValueError):
-    """A malformed or unsolvable handshake / instance."""
 
 
 @lru_cache(maxsize=32)
@@ -77,96 +72,38 @@ def monomials(x: Array, degree: int) -> Array:
     return np.array([np.prod(x[list(t)]) for t in idx], dtype=np.float64)
 
 
-@dataclass(frozen=True)
-class SeparateHandshake:
-    """The transformed problem the cloud receives once per key epoch (see module docstring).
+def _check_shapes(hs: SeparateHandshake) -> None:
+    """Raise :class:`SeparateMPCError` unless every handshake field has the shape its dimensions imply.
 
-    Shapes (``n̄, m̄, p̄`` transformed dimensions, ``z`` monomials, ``q`` input-bound rows,
-    ``r`` output-bound rows): ``A (n̄, n̄)``, ``B (n̄, m̄)``, ``C (p̄, n̄)``, ``c_x (n̄,)``,
-    ``c_y (p̄,)``, ``E_z (n̄, z)``, ``M (n̄+m̄+z+1, n̄+m̄+z+1)``, ``P (n̄+1, n̄+1)``,
-    ``Ex (q, n̄)``, ``Eu (q, m̄)``, ``EZ (q, z)``, ``e0, lo, hi (q,)``, ``Cy (r, n̄)``,
-    ``cy0, y_lo, y_hi (r,)``. ``key_id`` is the public identifier of the key (0: none given).
+    With ``n̄ = A.shape[0]``, ``m̄ = B.shape[1]``, ``z = E_z.shape[1]``, ``q = Ex.shape[0]`` and
+    ``r = Cy.shape[0]``: ``A (n̄, n̄)``, ``B, E_z (n̄, ·)``, ``C (p̄, n̄)``, ``c_x (n̄,)``, ``c_y (p̄,)``,
+    ``Ex (q, n̄)``, ``Eu (q, m̄)``, ``EZ (q, z)``, ``e0, lo, hi (q,)``, ``Cy (r, n̄)``, ``cy0, y_lo,
+    y_hi (r,)`` (wire data checked before any product, so that a malformed handshake is refused
+    and a numpy shape error below is a bug).
     """
-
-    mechanism: str
-    epoch: int
-    degree: int
-    A: Array
-    B: Array
-    C: Array
-    c_x: Array
-    c_y: Array
-    E_z: Array
-    M: Array
-    P: Array
-    Ex: Array
-    Eu: Array
-    EZ: Array
-    e0: Array
-    lo: Array
-    hi: Array
-    Cy: Array
-    cy0: Array
-    y_lo: Array
-    y_hi: Array
-    key_id: int = 0
-
-    @property
-    def n(self) -> int:
-        """Transformed state dimension ``n̄``."""
-        return int(self.A.shape[0])
-
-    @property
-    def m(self) -> int:
-        """Transformed input dimension ``m̄``."""
-        return int(self.B.shape[1])
-
-    @property
-    def z(self) -> int:
-        """Number of monomials in ``Z(x̃)``."""
-        return int(self.E_z.shape[1])
-
-
-@dataclass(frozen=True)
-class SeparateInstance:
-    """Per-step data: the transformed state ``x̃_k`` ``(n̄,)`` of instance ``index`` (key ``key_id``)."""
-
-    index: int
-    epoch: int
-    x_tilde: Array
-    key_id: int = 0
-
-
-@dataclass(frozen=True)
-class SeparateSolution:
-    """The cloud's answer: the optimiser pair of eq:classic_mpc_cons in transformed coordinates,
-    the input sequence ``u_tilde`` ``(N, m̄)`` and the predicted states ``x_tilde`` ``(N+1, n̄)``
-    (``x̃_0 … x̃_N``), for the key ``key_id`` of the instance; ``duals`` the multipliers of the
-    cloud's dense QP ``G_c v ≤ e_c(x̃_a)`` (empty when not computed) and ``certified`` whether the
-    cloud's refinement certified ``(v, duals)`` (issue 15)."""
-
-    index: int
-    epoch: int
-    u_tilde: Array
-    x_tilde: Array
-    status: QPStatus
-    solve_time: float
-    key_id: int = 0
-    duals: Array = field(default_factory=lambda: np.zeros(0))
-    certified: bool = False
-    refine_time: float = 0.0
+    n, m, z = hs.n, hs.m, hs.z
+    p, q, r = hs.C.shape[0], hs.Ex.shape[0], hs.Cy.shape[0]
+    expected = {"A": (n, n), "B": (n, m), "C": (p, n), "c_x": (n,), "c_y": (p,), "E_z": (n, z),
+                "Ex": (q, n), "Eu": (q, m), "EZ": (q, z), "e0": (q,), "lo": (q,), "hi": (q,),
+                "Cy": (r, n), "cy0": (r,), "y_lo": (r,), "y_hi": (r,)}
+    for name, shape in expected.items():
+        got = np.shape(getattr(hs, name))
+        if got != shape:
+            raise SeparateMPCError(f"handshake field {name} must have shape {shape}, got {got}")
 
 
 class SeparateCloudMPC:
     """The cloud's MPC for one handshake and horizon ``N`` (steps 1–3 of the module docstring)."""
 
-    def __init__(self, handshake: SeparateHandshake, N: int, *, eps: float = 1e-9, refine: bool = False) -> None:
+    def __init__(self, handshake: SeparateHandshake, N: int, *, eps: float = DEFAULT_EPS,
+                 refine: bool = False) -> None:
         if N < 1:
             raise SeparateMPCError(f"horizon N must be >= 1, got {N}")
         hs = handshake
         n, m, z = hs.n, hs.m, hs.z
         if hs.M.shape != (n + m + z + 1,) * 2 or hs.P.shape != (n + 1, n + 1):
             raise SeparateMPCError("handshake cost matrices do not match the model dimensions")
+        _check_shapes(hs)
         self.handshake = hs
         self.N = N
         # Step 1: v = ũ + K Z(x̃) removes the polynomial part.
@@ -208,7 +145,9 @@ class SeparateCloudMPC:
             S=Ma[:na, na:], Ex=Ex_a, Eu=Eu_a, Cy=Cy_a,
             u_min=hs.lo, u_max=hs.hi, y_min=hs.y_lo, y_max=hs.y_hi,
         )
-        self._solver = ClarabelQPSolver(self.dense.H, self.dense.G, eps=eps)
+        # the one Hessian check of this structure (the service does not repeat it); raises HessianError
+        self.hessian = check_hessian(self.dense.H)
+        self._solver = make_qp_solver("clarabel", self.hessian, self.dense.G, eps=eps)
         # Issue 15: the active-set refinement of the cloud's own QP. It needs H ≻ 0; the lifted
         # variants (m̃ > m) leave H singular along ker Ḡˡ, and their answers go out unrefined.
         self.refiner: CloudRefiner | None = None

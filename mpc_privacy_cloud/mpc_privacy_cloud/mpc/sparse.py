@@ -23,7 +23,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from mpc_privacy_cloud.qp import ClarabelQPSolver, QPResult
+from mpc_privacy_cloud.errors import MPCError
+from mpc_privacy_cloud.qp import DEFAULT_EPS, ClarabelQPSolver, QPResult
 
 __all__ = ["SparseMPC", "SparseMPCSolution", "build_sparse_mpc"]
 
@@ -49,20 +50,25 @@ class SparseMPC:
 
     One :class:`~mpc_privacy_cloud.qp.ClarabelQPSolver` is built; :meth:`solve`
     changes only the equality right-hand side (the initial state).
+
+    Raises
+    ------
+    MPCError
+        Inconsistent shapes, ``N < 1`` or an initial state of the wrong size.
     """
 
     def __init__(self, A: ArrayLike, B: ArrayLike, C: ArrayLike, Q: ArrayLike, R: ArrayLike,
                  P: ArrayLike, N: int, *, u_min: ArrayLike | None = None, u_max: ArrayLike | None = None,
-                 y_min: ArrayLike | None = None, y_max: ArrayLike | None = None, eps: float = 1e-9) -> None:
+                 y_min: ArrayLike | None = None, y_max: ArrayLike | None = None, eps: float = DEFAULT_EPS) -> None:
         A_, B_, C_ = (np.atleast_2d(np.asarray(M, dtype=np.float64)) for M in (A, B, C))
         Q_, R_, P_ = (np.atleast_2d(np.asarray(M, dtype=np.float64)) for M in (Q, R, P))
         if N < 1:
-            raise ValueError(f"horizon N must be >= 1, got {N}")
+            raise MPCError(f"horizon N must be >= 1, got {N}")
         n, m, p = A_.shape[0], B_.shape[1], C_.shape[0]
         for name, M, shape in (("A", A_, (n, n)), ("B", B_, (n, m)), ("C", C_, (p, n)),
                                ("Q", Q_, (n, n)), ("R", R_, (m, m)), ("P", P_, (n, n))):
             if M.shape != shape:
-                raise ValueError(f"{name} must have shape {shape}, got {M.shape}")
+                raise MPCError(f"{name} must have shape {shape}, got {M.shape}")
         self.N, self.n, self.m, self.p = N, n, m, p
         nx = (N + 1) * n
         Qx = sp.block_diag([sp.kron(sp.identity(N), Q_), sp.csr_matrix(P_)])
@@ -94,13 +100,14 @@ class SparseMPC:
         keep = np.isfinite(b)
         self.G = G[keep].tocsc()
         self.b = b[keep]
+        # Clarabel directly: the only registered back-end with equality constraints (BackendInfo.equalities)
         self._solver = ClarabelQPSolver(self.H, self.G, A_eq=self.A_eq, eps=eps)
 
     def solve(self, x0: ArrayLike) -> SparseMPCSolution:
         """Solve eq:classic_mpc_cons for the initial state ``x0`` (shape ``(n,)``)."""
         x0_ = np.asarray(x0, dtype=np.float64).reshape(-1)
         if x0_.size != self.n:
-            raise ValueError(f"x0 must have {self.n} entries, got {x0_.size}")
+            raise MPCError(f"x0 must have {self.n} entries, got {x0_.size}")
         b_eq = np.concatenate([x0_, np.zeros(self.N * self.n)])
         res = self._solver.solve(np.zeros(self.H.shape[0]), self.b, b_eq)
         nx = (self.N + 1) * self.n

@@ -26,7 +26,18 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from mpc_privacy_cloud.qp.result import QPInputError, QPResult, QPStatus, check_options
+from mpc_privacy_cloud.errors import QPInputError
+from mpc_privacy_cloud.qp.base import (
+    DEFAULT_EPS,
+    CheckedHessian,
+    as_matrix,
+    as_vector,
+    check_columns,
+    check_hessian,
+    check_options,
+    invalid_input_result,
+)
+from mpc_privacy_cloud.qp.result import QPResult, QPStatus
 
 __all__ = ["ClarabelQPSolver", "solve_qp"]
 
@@ -47,42 +58,6 @@ _STATUS_MAP: dict[object, QPStatus] = {
     clarabel.SolverStatus.CallbackTerminated: QPStatus.NUMERICAL_ERROR,
 }
 
-# Relative tolerance for symmetry / positive semidefiniteness of H: H arrives
-# from products of transformed matrices, so entries carry rounding of order
-# 1e-16·‖H‖ per product; 1e-8·max(1, ‖H‖) leaves eight orders of margin and
-# still rejects genuinely asymmetric or indefinite data.
-_STRUCT_RTOL = 1e-8
-
-
-def _as_matrix(M: ArrayLike | sp.spmatrix, name: str) -> sp.csc_matrix:
-    if sp.issparse(M):
-        out = sp.csc_matrix(M, dtype=np.float64)
-    else:
-        arr = np.asarray(M, dtype=np.float64)
-        if arr.ndim != 2:
-            raise QPInputError(f"{name} must be a 2-D matrix, got shape {arr.shape}")
-        out = sp.csc_matrix(arr)
-    if not np.all(np.isfinite(out.data)):
-        raise QPInputError(f"{name} contains non-finite entries")
-    return out
-
-
-def _check_hessian(H: sp.csc_matrix) -> sp.csc_matrix:
-    """Validate that ``H`` is square, symmetric and PSD; return ``triu(H)`` (CSC)."""
-    if H.shape[0] != H.shape[1]:
-        raise QPInputError(f"H must be square, got shape {H.shape}")
-    scale = max(1.0, float(abs(H).max()) if H.nnz else 0.0)
-    asym = abs(H - H.T)
-    if asym.nnz and float(asym.max()) > _STRUCT_RTOL * scale:
-        raise QPInputError("H is not symmetric")
-    Hs = 0.5 * (H + H.T)
-    if Hs.shape[0] and Hs.shape[0] <= 2000:
-        lam_min = float(np.linalg.eigvalsh(Hs.toarray())[0])
-        if lam_min < -_STRUCT_RTOL * scale:
-            raise QPInputError("H is not positive semidefinite")
-    return sp.triu(Hs, format="csc")
-
-
 class ClarabelQPSolver:
     """Clarabel solver for ``min ½ζᵀHζ + qᵀζ s.t. Gζ ≤ b`` with fixed ``(H, G)``.
 
@@ -90,7 +65,7 @@ class ClarabelQPSolver:
     ----------
     H:
         Hessian, shape ``(nv, nv)``, symmetric positive semidefinite (dense or
-        scipy sparse).
+        scipy sparse), or a :class:`~mpc_privacy_cloud.qp.base.CheckedHessian` (not checked again).
     G:
         Constraint matrix, shape ``(nc, nv)``; ``nc = 0`` is allowed.
     eps:
@@ -104,34 +79,41 @@ class ClarabelQPSolver:
     A_eq:
         Optional equality matrix, shape ``(ne, nv)``; then :meth:`solve` takes
         ``b_eq`` as well.
+
+    Raises
+    ------
+    QPInputError
+        Malformed data or options (:class:`~mpc_privacy_cloud.errors.HessianError` for ``H``, see
+        :func:`~mpc_privacy_cloud.qp.base.check_hessian`).
     """
+
+    #: Registry name (:class:`~mpc_privacy_cloud.qp.base.QPBackend`).
+    name = "clarabel"
 
     def __init__(
         self,
-        H: ArrayLike | sp.spmatrix,
+        H: ArrayLike | sp.spmatrix | CheckedHessian,
         G: ArrayLike | sp.spmatrix,
         *,
-        eps: float = 1e-9,
+        eps: float = DEFAULT_EPS,
         max_iter: int = 200,
         time_limit: float | None = None,
         direct_solve_method: str = "qdldl",
         A_eq: ArrayLike | sp.spmatrix | None = None,
     ) -> None:
-        H_ = _as_matrix(H, "H")
-        G_ = _as_matrix(G, "G")
-        if H_.shape[0] == 0:  # Clarabel panics (a Rust index error) on a problem without variables
-            raise QPInputError("the QP has no variables")
-        E_ = sp.csc_matrix((0, H_.shape[0])) if A_eq is None else _as_matrix(A_eq, "A_eq")
-        self._P = _check_hessian(H_)
-        self._H = (self._P + sp.triu(self._P, k=1, format="csc").T).tocsc()
-        if G_.shape[1] != H_.shape[0]:
-            raise QPInputError(f"G must have {H_.shape[0]} columns (the size of H), got {G_.shape[1]}")
-        if E_.shape[1] != H_.shape[0]:
-            raise QPInputError(f"A_eq must have {H_.shape[0]} columns (the size of H), got {E_.shape[1]}")
+        # the one Hessian check (also refuses a problem without variables, on which Clarabel panics)
+        self.hessian = check_hessian(H)
+        nv = self.hessian.size
+        G_ = sp.csc_matrix(as_matrix(G, "G"))
+        E_ = sp.csc_matrix((0, nv)) if A_eq is None else sp.csc_matrix(as_matrix(A_eq, "A_eq"))
+        self._H = self.hessian.csc()
+        self._P = sp.triu(self._H, format="csc")
+        check_columns(G_, nv)
+        check_columns(E_, nv, "A_eq")
         check_options(eps, max_iter, time_limit)
         self._G = G_
         self._E = E_
-        self.n_variables = int(H_.shape[0])
+        self.n_variables = nv
         self.n_constraints = int(G_.shape[0])
         self.n_equalities = int(E_.shape[0])
 
@@ -172,12 +154,6 @@ class ClarabelQPSolver:
         """The constraint matrix the solver was built with."""
         return self._G
 
-    def _vector(self, v: ArrayLike, size: int, name: str) -> Array:
-        arr = np.asarray(v, dtype=np.float64).reshape(-1)
-        if arr.size != size:
-            raise QPInputError(f"{name} must have {size} entries, got {arr.size}")
-        return np.ascontiguousarray(arr)
-
     def solve(self, q: ArrayLike, b: ArrayLike, b_eq: ArrayLike | None = None) -> QPResult:
         """Solve for new data ``q`` (shape ``(nv,)``) and ``b`` (shape ``(nc,)``).
 
@@ -189,18 +165,13 @@ class ClarabelQPSolver:
         ``x``) without calling the solver; wrong sizes raise :class:`QPInputError`.
         ``solve_time`` is the wall time of update + solve.
         """
-        q_ = self._vector(q, self.n_variables, "q")
-        b_ = self._vector(b, self.n_constraints, "b")
+        q_ = as_vector(q, self.n_variables, "q")
+        b_ = as_vector(b, self.n_constraints, "b")
         if b_eq is None and self.n_equalities:
             raise QPInputError(f"b_eq must have {self.n_equalities} entries, got none")
-        e_ = self._vector(np.zeros(0) if b_eq is None else b_eq, self.n_equalities, "b_eq")
+        e_ = as_vector(np.zeros(0) if b_eq is None else b_eq, self.n_equalities, "b_eq")
         if not (np.all(np.isfinite(q_)) and np.all(np.isfinite(b_)) and np.all(np.isfinite(e_))):
-            nan = math.nan
-            return QPResult(
-                x=np.full(self.n_variables, nan), y=np.full(self.n_constraints, nan),
-                status=QPStatus.INVALID_INPUT, objective=nan, iterations=0, solve_time=0.0,
-                primal_residual=nan, dual_residual=nan, y_eq=np.full(self.n_equalities, nan),
-            )
+            return invalid_input_result(self.n_variables, self.n_constraints, self.n_equalities)
         t0 = time.perf_counter()
         if self.n_constraints + self.n_equalities:
             self._solver.update(q=q_, b=np.concatenate([e_, b_]))
@@ -227,7 +198,7 @@ class ClarabelQPSolver:
 
 
 def solve_qp(
-    H: ArrayLike | sp.spmatrix,
+    H: ArrayLike | sp.spmatrix | CheckedHessian,
     q: ArrayLike,
     G: ArrayLike | sp.spmatrix,
     b: ArrayLike,

@@ -26,16 +26,29 @@ Consecutive solves warm-start from the previous working set (DAQP keeps it acros
 
 from __future__ import annotations
 
-import math
 import time
 
+import daqp
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from mpc_privacy_cloud.qp.result import QPInputError, QPResult, QPStatus, check_options
+from mpc_privacy_cloud.errors import QPInputError
+from mpc_privacy_cloud.qp.base import (
+    DEFAULT_EPS,
+    SINGULAR_RCOND,
+    CheckedHessian,
+    as_matrix,
+    as_vector,
+    check_columns,
+    check_hessian,
+    check_options,
+    invalid_input_result,
+    solution_result,
+)
+from mpc_privacy_cloud.qp.result import QPResult, QPStatus
 
-__all__ = ["DAQP_EXIT_FLAGS", "DaqpQPSolver"]
+__all__ = ["DAQP_EXIT_FLAGS", "SINGULAR_RCOND", "DaqpQPSolver"]
 
 Array = NDArray[np.float64]
 
@@ -54,50 +67,10 @@ DAQP_EXIT_FLAGS: dict[int, tuple[str, QPStatus]] = {
     -8: ("unsupported", QPStatus.NUMERICAL_ERROR),
 }
 
-# Relative tolerance for the symmetry of H, as in the Clarabel back-end: rounding of the
-# products that form H̃ is ~1e-16·‖H‖ per product; 1e-8 leaves eight orders of margin.
-_STRUCT_RTOL = 1e-8
-#: Smallest λ_min/λ_max of H accepted as positive definite. A singular PSD matrix formed in
-#: floating point shows |λ_min|/λ_max ~ n·1e-16 ≤ 1e-13 (n ≤ 400 here; the lifted separate
-#: Hessians show ~1e-16); the transformed H̃ of the paper's keys reach cond ≈ 4e10 at N = 100,
-#: two orders inside this bound. Below it a Cholesky-based solve would keep < 4 digits.
-SINGULAR_RCOND = 1e-12
-
-
 def _dense(M: ArrayLike | sp.spmatrix, name: str) -> Array:
     """``M`` as a finite, C-contiguous 2-D float64 array (DAQP reads dense row-major data)."""
-    arr = np.asarray(sp.csr_matrix(M).toarray() if sp.issparse(M) else M, dtype=np.float64)
-    if arr.ndim != 2:
-        raise QPInputError(f"{name} must be a 2-D matrix, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise QPInputError(f"{name} contains non-finite entries")
-    return np.ascontiguousarray(arr)
-
-
-def _check_hessian(H: Array) -> Array:
-    """Validate that ``H`` ``(nv, nv)`` is square, symmetric and positive definite; return it symmetrised.
-
-    The checks and messages of the Clarabel back-end (square, symmetric, PSD), plus the
-    positive definiteness DAQP's Cholesky factor needs (:data:`SINGULAR_RCOND`).
-    """
-    if H.shape[0] != H.shape[1]:
-        raise QPInputError(f"H must be square, got shape {H.shape}")
-    scale = max(1.0, float(np.abs(H).max(initial=0.0)))
-    if float(np.abs(H - H.T).max(initial=0.0)) > _STRUCT_RTOL * scale:
-        raise QPInputError("H is not symmetric")
-    Hs = np.ascontiguousarray(0.5 * (H + H.T))
-    try:
-        eig = np.linalg.eigvalsh(Hs)
-    except np.linalg.LinAlgError:
-        raise QPInputError("H: eigenvalues did not converge") from None
-    if eig[0] < -_STRUCT_RTOL * scale:
-        raise QPInputError("H is not positive semidefinite")
-    if eig[-1] <= 0.0 or eig[0] <= SINGULAR_RCOND * eig[-1]:
-        raise QPInputError(
-            f"H is singular or nearly so (λ_min/λ_max = {eig[0] / eig[-1] if eig[-1] > 0 else 0.0:.3g}): "
-            "DAQP factors H and needs it positive definite; use the 'clarabel' back-end"
-        )
-    return Hs
+    out = as_matrix(M, name)
+    return out if isinstance(out, np.ndarray) else np.ascontiguousarray(out.toarray())
 
 
 class DaqpQPSolver:
@@ -109,7 +82,9 @@ class DaqpQPSolver:
     Parameters
     ----------
     H:
-        Hessian, shape ``(nv, nv)``, symmetric **positive definite** (dense or scipy sparse).
+        Hessian, shape ``(nv, nv)``, symmetric **positive definite** (dense or scipy sparse), or a
+        :class:`~mpc_privacy_cloud.qp.base.CheckedHessian` (not checked again; its eigenvalues give
+        the definiteness test, :data:`~mpc_privacy_cloud.qp.base.SINGULAR_RCOND`).
     G:
         Constraint matrix, shape ``(nc, nv)``; ``nc = 0`` is allowed.
     eps:
@@ -120,29 +95,34 @@ class DaqpQPSolver:
         DAQP's ``iter_limit`` (working-set changes; the MPC QPs here need ≤ 12 per instance).
     time_limit:
         Seconds per solve (``None`` = no limit); exceeding it gives ``MAX_TIME``.
+
+    Raises
+    ------
+    QPInputError
+        Malformed data or options; :class:`~mpc_privacy_cloud.errors.HessianError` when ``H`` fails
+        the Hessian check or is singular (``λ_min/λ_max ≤ SINGULAR_RCOND``).
     """
+
+    #: Registry name (:class:`~mpc_privacy_cloud.qp.base.QPBackend`).
+    name = "daqp"
 
     def __init__(
         self,
-        H: ArrayLike | sp.spmatrix,
+        H: ArrayLike | sp.spmatrix | CheckedHessian,
         G: ArrayLike | sp.spmatrix,
         *,
-        eps: float = 1e-9,
+        eps: float = DEFAULT_EPS,
         max_iter: int = 1000,
         time_limit: float | None = None,
     ) -> None:
-        H_ = _dense(H, "H")
+        self.hessian = check_hessian(H)  # the one Hessian check (returns a CheckedHessian as it is)
+        self.hessian.require_definite("DAQP")
+        self._H = self.hessian.dense()
         G_ = _dense(G, "G")
-        if H_.shape[0] == 0:
-            raise QPInputError("the QP has no variables")
-        self._H = _check_hessian(H_)
-        if G_.shape[1] != H_.shape[0]:
-            raise QPInputError(f"G must have {H_.shape[0]} columns (the size of H), got {G_.shape[1]}")
+        check_columns(G_, self.hessian.size)
         check_options(eps, max_iter, time_limit)
-        import daqp  # a dependency of the cloud (requirements/python.txt); imported when used
-
         self._G = G_
-        self.n_variables = int(H_.shape[0])
+        self.n_variables = self.hessian.size
         self.n_constraints = int(G_.shape[0])
         self._blower = np.full(self.n_constraints, -np.inf)
         self._cold = np.zeros(self.n_constraints, dtype=np.int32)  # "sense": every row an inactive inequality
@@ -171,12 +151,6 @@ class DaqpQPSolver:
         """The constraint matrix the solver was built with."""
         return sp.csc_matrix(self._G)
 
-    def _vector(self, v: ArrayLike, size: int, name: str) -> Array:
-        arr = np.asarray(v, dtype=np.float64).reshape(-1)
-        if arr.size != size:
-            raise QPInputError(f"{name} must have {size} entries, got {arr.size}")
-        return np.ascontiguousarray(arr)
-
     def solve(self, q: ArrayLike, b: ArrayLike) -> QPResult:
         """Solve for new data ``q`` (shape ``(nv,)``) and ``b`` (shape ``(nc,)``).
 
@@ -184,15 +158,10 @@ class DaqpQPSolver:
         solver; wrong sizes raise :class:`QPInputError`. ``solve_time`` is the wall time of
         update + solve; ``iterations`` counts DAQP's working-set changes.
         """
-        q_ = self._vector(q, self.n_variables, "q")
-        b_ = self._vector(b, self.n_constraints, "b")
+        q_ = as_vector(q, self.n_variables, "q")
+        b_ = as_vector(b, self.n_constraints, "b")
         if not (np.all(np.isfinite(q_)) and np.all(np.isfinite(b_))):
-            nan = math.nan
-            return QPResult(
-                x=np.full(self.n_variables, nan), y=np.full(self.n_constraints, nan),
-                status=QPStatus.INVALID_INPUT, objective=nan, iterations=0, solve_time=0.0,
-                primal_residual=nan, dual_residual=nan,
-            )
+            return invalid_input_result(self.n_variables, self.n_constraints)
         t0 = time.perf_counter()
         if not self.n_constraints:  # DAQP's update indexes the bound vectors even when they are empty
             self._model.update(f=q_)
@@ -206,12 +175,4 @@ class DaqpQPSolver:
         self._reset = not status.ok
         x = np.array(x, dtype=np.float64)
         y = np.array(info["lam"], dtype=np.float64).reshape(-1)[: self.n_constraints]
-        Hx = self._H @ x
-        primal = float(np.max(self._G @ x - b_, initial=0.0))
-        dual = float(np.max(np.abs(Hx + q_ + self._G.T @ y), initial=0.0))
-        infeasible = status in (QPStatus.PRIMAL_INFEASIBLE, QPStatus.DUAL_INFEASIBLE)
-        objective = math.nan if infeasible else float(0.5 * x @ Hx + q_ @ x)
-        return QPResult(
-            x=x, y=y, status=status, objective=objective, iterations=int(info["iterations"]),
-            solve_time=elapsed, primal_residual=primal, dual_residual=dual,
-        )
+        return solution_result(self._H, self._G, q_, b_, x, y, status, int(info["iterations"]), elapsed)

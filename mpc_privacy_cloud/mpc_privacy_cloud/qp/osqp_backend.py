@@ -12,15 +12,17 @@ absolute and relative residuals) needs many iterations; solution polishing (an a
 refinement at the end) then makes the answer exact for its active set when it succeeds.
 
 OSQP is not a dependency of the cloud: it is installed with ``requirements/bench.txt`` and
-used by ``mpc-privacy bench`` as a peer. :func:`osqp_available` tells whether it is importable;
-constructing :class:`OsqpQPSolver` without it raises :class:`ModuleNotFoundError`.
+used by ``mpc-privacy bench`` as a peer; it is registered as the optional back-end ``"osqp"``
+(:func:`mpc_privacy_cloud.qp.available` lists it only when it is importable). This module stays
+importable without it (``osqp`` is imported in the constructor, deliberately, for that reason);
+constructing :class:`OsqpQPSolver` without it raises
+:class:`~mpc_privacy_cloud.errors.BackendUnavailableError` (a ``ModuleNotFoundError``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import importlib.util
-import math
 import os
 import sys
 import time
@@ -31,7 +33,19 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from mpc_privacy_cloud.qp.result import QPInputError, QPResult, QPStatus, check_options
+from mpc_privacy_cloud.errors import BackendUnavailableError
+from mpc_privacy_cloud.qp.base import (
+    DEFAULT_EPS,
+    CheckedHessian,
+    as_matrix,
+    as_vector,
+    check_columns,
+    check_hessian,
+    check_options,
+    invalid_input_result,
+    solution_result,
+)
+from mpc_privacy_cloud.qp.result import QPResult, QPStatus
 
 __all__ = ["OSQP_STATUS", "OsqpQPSolver", "osqp_available"]
 
@@ -72,15 +86,6 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(saved)
 
 
-def _as_csc(M: ArrayLike | sp.spmatrix, name: str) -> sp.csc_matrix:
-    out = sp.csc_matrix(M, dtype=np.float64) if sp.issparse(M) else sp.csc_matrix(np.asarray(M, dtype=np.float64))
-    if out.ndim != 2:
-        raise QPInputError(f"{name} must be a 2-D matrix")
-    if not np.all(np.isfinite(out.data)):
-        raise QPInputError(f"{name} contains non-finite entries")
-    return out
-
-
 class OsqpQPSolver:
     """OSQP solver for ``min ½ζᵀHζ + qᵀζ s.t. Gζ ≤ b`` with fixed ``(H, G)``.
 
@@ -90,43 +95,53 @@ class OsqpQPSolver:
     Parameters
     ----------
     H:
-        Hessian, shape ``(nv, nv)``, symmetric positive semidefinite (dense or scipy sparse).
+        Hessian, shape ``(nv, nv)``, symmetric positive semidefinite (dense or scipy sparse), or a
+        :class:`~mpc_privacy_cloud.qp.base.CheckedHessian` (not checked again).
     G:
         Constraint matrix, shape ``(nc, nv)``; ``nc = 0`` is allowed.
     eps:
         OSQP's ``eps_abs`` and ``eps_rel`` (ADMM residual tolerances).
     max_iter:
-        ADMM iterations. The default 50 000 is what eps = 1e-9 needs on the transformed QPs of
+        ADMM iterations. The default 50 000 is what DEFAULT_EPS (1e-9) needs on the transformed QPs of
         the paper's keys (cond(H̃) up to ~1e10), where ADMM's linear rate is slow.
     time_limit:
         Seconds per solve (``None`` = no limit); exceeding it gives ``MAX_TIME``.
     polish:
         OSQP's solution polishing (active-set refinement after ADMM).
+
+    Raises
+    ------
+    QPInputError
+        Malformed data or options (:class:`~mpc_privacy_cloud.errors.HessianError` for ``H``).
+    BackendUnavailableError
+        OSQP is not installed.
     """
+
+    #: Registry name (:class:`~mpc_privacy_cloud.qp.base.QPBackend`).
+    name = "osqp"
 
     def __init__(
         self,
-        H: ArrayLike | sp.spmatrix,
+        H: ArrayLike | sp.spmatrix | CheckedHessian,
         G: ArrayLike | sp.spmatrix,
         *,
-        eps: float = 1e-9,
+        eps: float = DEFAULT_EPS,
         max_iter: int = 50_000,
         time_limit: float | None = None,
         polish: bool = True,
     ) -> None:
-        H_ = _as_csc(H, "H")
-        G_ = _as_csc(G, "G")
-        if H_.shape[0] == 0 or H_.shape[0] != H_.shape[1]:
-            raise QPInputError(f"H must be square with at least one variable, got shape {H_.shape}")
-        if G_.shape[1] != H_.shape[0]:
-            raise QPInputError(f"G must have {H_.shape[0]} columns (the size of H), got {G_.shape[1]}")
+        self.hessian = check_hessian(H)  # the one Hessian check (returns a CheckedHessian as it is)
+        G_ = sp.csc_matrix(as_matrix(G, "G"))
+        check_columns(G_, self.hessian.size)
         check_options(eps, max_iter, time_limit)
-        import osqp  # optional (requirements/bench.txt): imported when used
+        if not osqp_available():
+            raise BackendUnavailableError("the optional QP back-end 'osqp' is not installed (requirements/bench.txt)")
+        import osqp  # optional (requirements/bench.txt): imported here so this module loads without it
 
-        self.n_variables = int(H_.shape[0])
+        self.n_variables = self.hessian.size
         self.n_constraints = int(G_.shape[0])
-        Hs = 0.5 * (H_ + H_.T)
-        self._H = sp.csc_matrix(Hs)
+        Hs = self.hessian.csc()
+        self._H = Hs
         self._G = G_
         self._settings: dict[str, Any] = {
             "eps_abs": float(eps), "eps_rel": float(eps), "max_iter": int(max_iter), "polishing": bool(polish),
@@ -155,12 +170,6 @@ class OsqpQPSolver:
         """The constraint matrix the solver was built with."""
         return self._G
 
-    def _vector(self, v: ArrayLike, size: int, name: str) -> Array:
-        arr = np.asarray(v, dtype=np.float64).reshape(-1)
-        if arr.size != size:
-            raise QPInputError(f"{name} must have {size} entries, got {arr.size}")
-        return np.ascontiguousarray(arr)
-
     def solve(self, q: ArrayLike, b: ArrayLike) -> QPResult:
         """Solve for new data ``q`` (shape ``(nv,)``) and ``b`` (shape ``(nc,)``).
 
@@ -168,13 +177,10 @@ class OsqpQPSolver:
         raise :class:`QPInputError`. ``solve_time`` is the wall time of update + solve; the
         residuals are computed from the returned ``(x, y)`` as in the other back-ends.
         """
-        q_ = self._vector(q, self.n_variables, "q")
-        b_ = self._vector(b, self.n_constraints, "b")
-        nan = math.nan
+        q_ = as_vector(q, self.n_variables, "q")
+        b_ = as_vector(b, self.n_constraints, "b")
         if not (np.all(np.isfinite(q_)) and np.all(np.isfinite(b_))):
-            return QPResult(x=np.full(self.n_variables, nan), y=np.full(self.n_constraints, nan),
-                            status=QPStatus.INVALID_INPUT, objective=nan, iterations=0, solve_time=0.0,
-                            primal_residual=nan, dual_residual=nan)
+            return invalid_input_result(self.n_variables, self.n_constraints)
         with _quiet_stdout():
             t0 = time.perf_counter()
             if self.n_constraints:
@@ -184,16 +190,7 @@ class OsqpQPSolver:
             res = self._prob.solve(raise_error=False)
             elapsed = time.perf_counter() - t0
         status = self._status.get(int(res.info.status_val), QPStatus.NUMERICAL_ERROR)
-        x = np.asarray(res.x, dtype=np.float64) if res.x is not None else np.full(self.n_variables, nan)
-        y = np.asarray(res.y, dtype=np.float64) if res.y is not None else np.full(self.n_constraints, nan)
-        if not np.all(np.isfinite(x)):
-            return QPResult(x=x, y=y, status=status if not status.ok else QPStatus.NUMERICAL_ERROR, objective=nan,
-                            iterations=int(res.info.iter), solve_time=elapsed, primal_residual=nan,
-                            dual_residual=nan)
-        Hx = self._H @ x
-        primal = float(np.max(self._G @ x - b_, initial=0.0))
-        dual = float(np.max(np.abs(Hx + q_ + self._G.T @ y), initial=0.0)) if np.all(np.isfinite(y)) else nan
-        infeasible = status in (QPStatus.PRIMAL_INFEASIBLE, QPStatus.DUAL_INFEASIBLE)
-        return QPResult(x=x, y=y, status=status, objective=nan if infeasible else float(0.5 * x @ Hx + q_ @ x),
-                        iterations=int(res.info.iter), solve_time=elapsed, primal_residual=primal,
-                        dual_residual=dual)
+        nv, nc = self.n_variables, self.n_constraints
+        x = np.asarray(res.x, dtype=np.float64) if res.x is not None else np.full(nv, np.nan)
+        y = np.asarray(res.y, dtype=np.float64) if res.y is not None else np.full(nc, np.nan)
+        return solution_result(self._H, self._G, q_, b_, x, y, status, int(res.info.iter), elapsed)

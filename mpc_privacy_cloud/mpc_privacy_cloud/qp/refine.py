@@ -49,6 +49,8 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike, NDArray
 
+from mpc_privacy_cloud.errors import CloudRefineError  # defined with the project's other errors
+
 Array = NDArray[np.float64]
 
 __all__ = [
@@ -78,10 +80,6 @@ DEFAULT_ACTIVE_TOL = 1e-6
 EXTENDED_PRECISION = bool(np.finfo(np.longdouble).eps < 1e-18)
 _LD: type[np.floating[Any]] = np.longdouble if EXTENDED_PRECISION else np.float64
 _EPS = float(np.finfo(np.float64).eps)
-
-
-class CloudRefineError(ValueError):
-    """Malformed input to the refinement (shapes, non-finite structure, ``H̃`` not positive definite)."""
 
 
 @dataclass(frozen=True)
@@ -213,7 +211,7 @@ class CloudRefiner:
             try:
                 lu = sla.lu_factor(K, check_finite=False)
                 y = sla.lu_solve(lu, rhs, check_finite=False)
-            except (np.linalg.LinAlgError, sla.LinAlgWarning, ValueError):
+            except (np.linalg.LinAlgError, sla.LinAlgWarning):  # singular / ill-conditioned K (a ValueError: a bug)
                 lu = None
         if lu is None or not np.isfinite(y).all():  # dependent active rows: least squares, no refinement
             y = sla.lstsq(K, rhs, check_finite=False)[0]

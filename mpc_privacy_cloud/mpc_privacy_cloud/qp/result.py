@@ -9,28 +9,15 @@ scaled internal residuals), so that results of different back-ends compare.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc_privacy_cloud.errors import QPInputError  # re-exported: its historical home
+
 __all__ = ["QPInputError", "QPResult", "QPStatus"]
-
-
-class QPInputError(ValueError):
-    """The QP data handed to a solver is malformed (shapes, non-finite or non-convex data)."""
-
-
-def check_options(eps: float, max_iter: int, time_limit: float | None) -> None:
-    """Validate the options every back-end takes (tolerance, iteration and time limits)."""
-    if not (eps > 0 and math.isfinite(eps)):
-        raise QPInputError(f"eps must be a positive finite number, got {eps}")
-    if max_iter < 1:
-        raise QPInputError(f"max_iter must be >= 1, got {max_iter}")
-    if time_limit is not None and not time_limit > 0:
-        raise QPInputError(f"time_limit must be positive or None, got {time_limit}")
 
 
 class QPStatus(Enum):

@@ -31,7 +31,8 @@ workspace has claimed it. Both are checked:
 The candidates are domains 1–100, or those ``MPC_PRIVACY_FREE_DOMAINS`` lists (e.g. ``60-69`` or
 ``26,36,46``: a site that hands out domain ranges confines the picker to its own).
 
-No rclpy import: this module runs before any node exists.
+No rclpy import at module level: this module runs before any node exists (:func:`init_context`
+imports rclpy when it makes a context).
 """
 
 from __future__ import annotations
@@ -41,10 +42,16 @@ import fcntl
 import os
 import random
 import socket
-from collections.abc import Iterable, Mapping
+import threading
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
+
+from mpc_privacy_cloud.errors import DomainError  # defined with the project's other errors
 
 __all__ = [
+    "DISCOVERY_RANGES",
     "DOMAIN_ID_ENV",
     "FREE_DOMAINS",
     "FREE_DOMAINS_ENV",
@@ -54,12 +61,18 @@ __all__ = [
     "bound_udp_ports",
     "candidate_domains",
     "claim_domain",
+    "confine_transport",
+    "discovery_environment",
     "domain_in_use",
     "domain_port_block",
     "held_domains",
+    "init_context",
+    "loopback_profile",
     "pick_free_domain",
+    "plant_context",
     "release_domain",
     "resolve_domain_id",
+    "resolve_domain_pair",
 ]
 
 DOMAIN_ID_ENV = "ROS_DOMAIN_ID"
@@ -79,10 +92,13 @@ _DEFAULT_LOCK_DIR = "/tmp/mpc-privacy-domains"
 _HELD: dict[int, int] = {}
 #: The domain :func:`resolve_domain_id` picked for this process (reused by later calls).
 _PROCESS_DOMAIN: list[int] = []
-
-
-class DomainError(ValueError):
-    """A requested domain id is invalid, or no free domain is left."""
+#: The cloud domain :func:`resolve_domain_pair` picked for this process (reused by later calls).
+_PROCESS_CLOUD_DOMAIN: list[int] = []
+#: Environment variables rcl reads in ``rcl_init`` (``rcl_get_automatic_discovery_range``,
+#: ``rcl_get_discovery_static_peers``) into the context's ``rmw_init_options.discovery_options``.
+RANGE_ENV, PEERS_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_STATIC_PEERS"
+#: The values ``ROS_AUTOMATIC_DISCOVERY_RANGE`` accepts (rcl/discovery_options.c).
+DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")
 
 
 def domain_port_block(domain: int) -> range:
@@ -254,3 +270,160 @@ def resolve_domain_id(requested: int | None = None, *, env: Mapping[str, str] | 
     domain = pick_free_domain()
     _PROCESS_DOMAIN[:] = [domain]
     return domain
+
+
+def resolve_domain_pair(plant: int | None = None, cloud: int | None = None, *,
+                        env: Mapping[str, str] | None = None) -> tuple[int, int]:
+    """The two DDS domains of a gateway session (issue 14): ``(plant domain, cloud domain)``.
+
+    The plant domain is :func:`resolve_domain_id` of ``plant`` (``--domain-id``, else
+    ``ROS_DOMAIN_ID``, else a free one). The cloud domain is ``cloud`` (``--cloud-domain-id``),
+    else a free domain other than the plant's, picked once per process like
+    :func:`resolve_domain_id` and reused by later calls while it differs from the plant domain.
+    Raises :class:`DomainError` when the two are equal (one domain would be no boundary) or invalid.
+    """
+    plant_id = resolve_domain_id(plant, env=env)
+    if cloud is not None:
+        cloud_id = _check_domain(cloud, "--cloud-domain-id")
+    elif _PROCESS_CLOUD_DOMAIN and _PROCESS_CLOUD_DOMAIN[0] in _HELD and _PROCESS_CLOUD_DOMAIN[0] != plant_id:
+        cloud_id = _PROCESS_CLOUD_DOMAIN[0]
+    else:
+        cloud_id = pick_free_domain([d for d in candidate_domains(env) if d != plant_id])
+        _PROCESS_CLOUD_DOMAIN[:] = [cloud_id]
+    if cloud_id == plant_id:
+        raise DomainError(f"the cloud domain must differ from the plant domain (both {plant_id}): "
+                          "on one domain every node of the cloud's side reads the plant's states and inputs")
+    return plant_id, cloud_id
+
+
+#: Serialises the environment changes of :func:`discovery_environment` within this process.
+_ENV_LOCK = threading.Lock()
+
+
+@contextmanager
+def discovery_environment(discovery_range: str | None, static_peers: str | None) -> Iterator[None]:
+    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE`` / ``ROS_STATIC_PEERS`` for the block, then restore them.
+
+    ``None`` leaves a variable as it is; ``""`` for the peers removes ``ROS_STATIC_PEERS``. rcl reads
+    both once, in ``rcl_init`` (``rclpy.init``), into the context's discovery options, and
+    rmw_fastrtps builds the participant of that context from them (LOCALHOST: no multicast
+    locator, initial peers 127.0.0.1 plus the static peers), so a context initialised inside the
+    block keeps these settings for its life (test/system/test_boundary.py proves it per context).
+    """
+    if discovery_range is not None and discovery_range not in DISCOVERY_RANGES:
+        raise DomainError(f"discovery range must be one of {', '.join(DISCOVERY_RANGES)}, got {discovery_range!r}")
+    with _ENV_LOCK:
+        saved = {name: os.environ.get(name) for name in (RANGE_ENV, PEERS_ENV)}
+        try:
+            if discovery_range is not None:
+                os.environ[RANGE_ENV] = discovery_range
+            if static_peers is not None:
+                if static_peers:
+                    os.environ[PEERS_ENV] = static_peers
+                else:
+                    os.environ.pop(PEERS_ENV, None)
+            yield
+        finally:
+            for name, value in saved.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
+
+
+def init_context(domain_id: int, *, discovery_range: str | None = None, static_peers: str | None = None,
+                 args: list[str] | None = None) -> Any:
+    """A new, initialised rclpy ``Context`` on ``domain_id`` with its own discovery settings.
+
+    ``discovery_range`` / ``static_peers`` as in :func:`discovery_environment` (``None``: the
+    process environment's). rclpy installs no signal handler for it (the executables record
+    signals themselves, :mod:`mpc_privacy_cloud.ros.main`); the caller shuts it down
+    (``rclpy.shutdown(context=ctx)``).
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    ctx = Context()
+    with discovery_environment(discovery_range, static_peers):
+        rclpy.init(args=args, context=ctx, domain_id=_check_domain(domain_id, "init_context"),
+                   signal_handler_options=SignalHandlerOptions.NO)
+    return ctx
+
+
+def plant_context(domain_id: int, *, args: list[str] | None = None) -> Any:
+    """The plant side's context: ``domain_id``, discovery ``LOCALHOST`` and no static peer, whatever
+    the environment says (the plant domain never leaves this host; issue 14)."""
+    return init_context(domain_id, discovery_range="LOCALHOST", static_peers="", args=args)
+
+
+#: The Fast DDS variables naming the XML profiles file a process loads (once, at its first participant).
+PROFILE_ENV_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+#: Where :func:`loopback_profile` writes its file (one per content; shared by the users of the host).
+PROFILE_DIR_ENV = "MPC_PRIVACY_PROFILE_DIR"
+
+_LOOPBACK_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<!-- mpc-privacy (issue 14): every participant of this process on this host only. UDPv4 bound to
+     127.0.0.1 and shared memory; no builtin transport, so no socket on another interface. -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>mpc_privacy_loopback_udp</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>mpc_privacy_shm</transport_id>
+      <type>SHM</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="mpc_privacy_plant_side" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>mpc_privacy_loopback_udp</transport_id>
+        <transport_id>mpc_privacy_shm</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
+
+
+def loopback_profile() -> Path:
+    """A Fast DDS XML profile file that keeps every participant of a process on this host (issue 14).
+
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` only chooses where a participant *looks* for peers
+    (no multicast, initial peer 127.0.0.1): its sockets still listen on every interface, and a
+    participant on another host that names this host as a static peer discovers it and receives
+    its data (measured: test/system/test_multihost_netns.py, the control run). This profile binds
+    the UDP transport to 127.0.0.1 (and keeps shared memory): nothing from another host reaches
+    the participant. Fast DDS reads the profile once per process, for every context of it
+    (:data:`PROFILE_ENV_VARS`), so it is the *plant side's* transport: the plant, the proxy (whose
+    cloud side then reaches the cloud host through the relay, :mod:`mpc_privacy_plant.relay_node`)
+    and the plant-side recorder. Written once per content to ``$MPC_PRIVACY_PROFILE_DIR`` (default
+    ``/tmp/mpc-privacy-fastdds``); returns its path.
+    """
+    import hashlib
+
+    directory = Path(os.environ.get(PROFILE_DIR_ENV) or "/tmp/mpc-privacy-fastdds")
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"loopback-{hashlib.sha256(_LOOPBACK_XML.encode()).hexdigest()[:12]}.xml"
+    if not path.exists() or path.read_text() != _LOOPBACK_XML:
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(_LOOPBACK_XML)
+        tmp.replace(path)
+    return path
+
+
+def confine_transport(env: dict[str, str] | None = None) -> bool:
+    """Give this process (or ``env``) the loopback-only profile of :func:`loopback_profile`, unless
+    a profiles file is named already (then the caller's choice stands). True if it was set.
+
+    Effective only before the process's first DDS participant (Fast DDS loads profiles once).
+    """
+    target = os.environ if env is None else env
+    if any(target.get(name) for name in PROFILE_ENV_VARS):
+        return False
+    target[PROFILE_ENV_VARS[0]] = str(loopback_profile())
+    return True

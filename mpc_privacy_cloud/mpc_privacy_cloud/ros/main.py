@@ -20,8 +20,10 @@ are recorded and change nothing.
 
 from __future__ import annotations
 
+import io
 import os
 import signal
+import sys
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -34,6 +36,57 @@ POLL_SECONDS = 0.1
 #: Spin this long after a node finished by itself (e.g. the lifecycle *shutdown* transition asked
 #: through its service), so that the service's response leaves the process before it exits.
 LINGER_SECONDS = 0.3
+
+
+#: Environment variable that picks the executor of every executable (``events`` or ``single``).
+EXECUTOR_ENV = "MPC_PRIVACY_EXECUTOR"
+#: The executors :func:`make_executor` knows: rclpy's C++ event-driven ``EventsExecutor`` (the
+#: default, issue 17) and the Python ``SingleThreadedExecutor``.
+EXECUTORS = ("events", "single")
+#: Executor of the executables and of ``mpc-privacy session`` unless told otherwise.
+DEFAULT_EXECUTOR = "events"
+
+
+def executor_kind(kind: str | None = None) -> str:
+    """The executor to use: ``kind`` if given, else ``$MPC_PRIVACY_EXECUTOR``, else :data:`DEFAULT_EXECUTOR`.
+
+    Raises :class:`ValueError` naming the allowed values when the choice is not one of :data:`EXECUTORS`.
+    """
+    chosen = (kind or os.environ.get(EXECUTOR_ENV) or DEFAULT_EXECUTOR).strip().lower()
+    if chosen not in EXECUTORS:
+        source = "executor" if kind else EXECUTOR_ENV
+        raise ValueError(f"{source} = {chosen!r}: use one of {', '.join(EXECUTORS)}")
+    return chosen
+
+
+def make_executor(kind: str | None = None, context: Any = None) -> Any:
+    """A new executor of :func:`executor_kind` ``(kind)`` on ``context`` (default: rclpy's default context).
+
+    ``events`` is :func:`rclpy.experimental.EventsExecutor`: it waits and dispatches in C++
+    (its timers are driven from C++ too; callbacks run one at a time on the spinning thread, like
+    the single-threaded executor), where ``SingleThreadedExecutor`` rebuilds a wait set in Python
+    for every callback (the largest item of a session's profile, issue 17: README). ``single`` is
+    :class:`rclpy.executors.SingleThreadedExecutor`. Both have ``add_node``, ``remove_node``,
+    ``spin_once(timeout_sec)`` and ``shutdown``, all the workspace uses.
+    """
+    if executor_kind(kind) == "events":
+        from rclpy.experimental import EventsExecutor
+
+        # EventsExecutor() calls faulthandler.enable(), which needs sys.stderr to have a file
+        # descriptor; under pytest's capture, in a notebook or with a redirected stream it has none
+        # (io.UnsupportedOperation). Crash backtraces then go to the process's own stderr.
+        stream = sys.stderr
+        try:
+            stream.fileno()
+        except (AttributeError, OSError, io.UnsupportedOperation):
+            sys.stderr = sys.__stderr__
+        try:
+            return EventsExecutor(context=context)
+        finally:
+            sys.stderr = stream
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor(context=context)
 
 
 def confine_discovery() -> None:
@@ -123,21 +176,39 @@ def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None) -> i
     sets ``node.exit_code`` (the proxy: 1 when its automatic *configure* failed);
     :data:`EXIT_BAD_PARAMETER` when the node refuses a parameter value at start
     (:class:`~mpc_privacy_cloud.ros.params.ParameterError`), printed as one ERROR log line that
-    names the parameter, the value and what is allowed, without a traceback.
+    names the parameter, the value and what is allowed, without a traceback (so is a wrong
+    ``$MPC_PRIVACY_EXECUTOR``).
+
+    The executor is :func:`make_executor` of ``$MPC_PRIVACY_EXECUTOR`` (``events`` by default,
+    ``single`` for rclpy's ``SingleThreadedExecutor``). Before ``rclpy.init`` the shared-memory
+    files of this domain's Fast DDS ports that killed processes left behind are removed
+    (:func:`~mpc_privacy_cloud.ros.local_transport.clean_for_this_process`; one INFO line says how many).
     """
     confine_discovery()
     stop = handle_stop_signals()  # before rclpy is even imported: a signal during start-up is a clean stop too
     import time
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.logging import get_logger
     from rclpy.signals import SignalHandlerOptions
 
     from mpc_privacy_cloud.ros.params import ParameterError
 
+    try:
+        kind = executor_kind()
+    except ValueError as exc:  # a wrong $MPC_PRIVACY_EXECUTOR: one ERROR line, like a wrong parameter
+        get_logger("mpc_privacy").error(str(exc))
+        return EXIT_BAD_PARAMETER
+    from mpc_privacy_cloud.ros.local_transport import clean_for_this_process
+
+    # shared-memory files of this domain's ports left by killed processes (no stale-port warnings)
+    cleaned = clean_for_this_process()
     rclpy.init(args=list(args) if args is not None else None, signal_handler_options=SignalHandlerOptions.NO)
-    executor = SingleThreadedExecutor()
+    if cleaned is not None and (cleaned.ports_removed or cleaned.errors):
+        get_logger("mpc_privacy").info(f"removed the shared-memory files of {len(cleaned.ports_removed)} stale "
+                                       f"Fast DDS port(s) of this domain ({cleaned.errors} not removable)")
+    executor = make_executor(kind)
     node = None
     try:
         try:

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mpc_privacy_cloud.errors import ParameterError  # defined with the project's other errors
+
 #: A plain validator: returns an error text, or None when the value is valid.
 Validator = Callable[[Any], str | None]
 
@@ -30,21 +32,6 @@ DYNAMIC = object()
 CONFIGURABLE = object()
 
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
-
-
-class ParameterError(ValueError):
-    """A parameter value a node cannot start with (or a change it refuses).
-
-    ``str()`` is one line naming the parameter, the value and what is allowed, e.g.
-    ``parameter 'mode' = 'fast' is invalid: must be one of 'lockstep', 'realtime'``.
-    """
-
-    def __init__(self, name: str, value: Any, allowed: str, *, node_name: str = "") -> None:
-        self.name = name
-        self.value = value
-        self.allowed = allowed
-        self.node_name = node_name
-        super().__init__(f"parameter {name!r} = {value!r} is invalid: must be {allowed}")
 
 
 def _is_number(value: Any) -> bool:

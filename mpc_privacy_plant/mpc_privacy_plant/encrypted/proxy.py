@@ -43,16 +43,13 @@ from mpc_privacy_plant.encrypted.scheme import (
     iterations_for_tolerance,
     solve_error_bound,
 )
+from mpc_privacy_plant.errors import OverflowRiskError  # defined with the project's other errors
 from mpc_privacy_plant.mechanisms.keys import KeySerialisationError
 from mpc_privacy_plant.models import PlantModel
 
 __all__ = ["EncryptedMPCProxy", "EncryptedSolve", "EncryptedStep", "OverflowRiskError"]
 
 Array = NDArray[np.float64]
-
-
-class OverflowRiskError(ArithmeticError):
-    """A product ``M̂ẑ + N̂x̂`` could reach ``n/2`` and wrap around modulo ``n`` (state too large)."""
 
 
 @dataclass(frozen=True)

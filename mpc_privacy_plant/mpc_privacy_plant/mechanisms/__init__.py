@@ -15,18 +15,17 @@ identifier from OS entropy in any case (:func:`new_key_id`, :mod:`.epochs`); the
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from typing import Any
 
+from mpc_privacy_plant.errors import MechanismError  # defined with the project's other errors
 from mpc_privacy_plant.mechanisms.dense import (
     DENSE_VARIANTS,
     DenseMechanism,
     DenseMechanismError,
-    QPInstance,
-    QPStructure,
     Recovered,
     UnknownInstanceError,
-    cloud_qp_data,
     relative_error,
 )
 from mpc_privacy_plant.mechanisms.epochs import new_key_id
@@ -44,15 +43,12 @@ __all__ = [
     "KKTPolisher",
     "KeySpec",
     "MechanismError",
-    "QPInstance",
-    "QPStructure",
     "Recovered",
     "RefineResult",
     "SeparateKey",
     "SeparateMechanism",
     "SeparateMechanismError",
     "UnknownInstanceError",
-    "cloud_qp_data",
     "key_spec",
     "make_mechanism",
     "new_key_id",
@@ -60,10 +56,6 @@ __all__ = [
 ]
 
 Mechanism = DenseMechanism | SeparateMechanism
-
-
-class MechanismError(ValueError):
-    """Unknown mechanism name or options that do not apply to it."""
 
 
 def _dense_factory(name: str) -> Callable[..., DenseMechanism]:
@@ -99,8 +91,9 @@ def make_mechanism(name: str, model: Any, N: int, *, distribution: DistributionN
     """
     if name not in MECHANISMS:
         raise MechanismError(f"unknown mechanism {name!r}; known: {sorted(MECHANISMS)}")
-    try:
-        return MECHANISMS[name](model, N, spec=key_spec(distribution), seed=seed, rekey_every=rekey_every,
-                                **options)
-    except TypeError as exc:
-        raise MechanismError(f"mechanism {name!r}: {exc}") from None
+    cls = SeparateMechanism if name in SEPARATE_VARIANTS else DenseMechanism
+    accepted = inspect.signature(cls).parameters
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:  # checked before the call: a TypeError from inside the constructor is a bug and propagates
+        raise MechanismError(f"mechanism {name!r}: unexpected option(s) {', '.join(unknown)}")
+    return MECHANISMS[name](model, N, spec=key_spec(distribution), seed=seed, rekey_every=rekey_every, **options)

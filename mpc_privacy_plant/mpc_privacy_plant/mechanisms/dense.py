@@ -22,8 +22,9 @@ Variants for the attacks of Section 4: ``send_F=True`` sends ``F`` once and ``x�
 instead of ``Fᵀx₀`` (Thm 4 "H and F known"); ``constrained=False`` drops the constraints
 (the "no a priori bounds" case of Section 4.3; the plain reference is then unconstrained too).
 
-Cloud-visible data are :class:`QPStructure` (once per key epoch) and :class:`QPInstance`
-(per step); they hold nothing else. Both carry the epoch's public key identifier ``key_id``
+Cloud-visible data are :class:`~mpc_privacy_cloud.protocol.QPStructure` (once per key epoch)
+and :class:`~mpc_privacy_cloud.protocol.QPInstance` (per step), the protocol's dataclasses;
+they hold nothing else. Both carry the epoch's public key identifier ``key_id``
 (:func:`~mpc_privacy_plant.mechanisms.epochs.new_key_id`: OS entropy, never derived from a seed).
 The proxy verifies the cloud's answer with :meth:`DenseMechanism.certify` (issue 15): the pair
 ``(ζ*, λ̃)`` is mapped back through the epoch's key and checked against the KKT conditions of
@@ -42,6 +43,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mpc_privacy_cloud.mpc.dense import DenseMPC
+from mpc_privacy_cloud.protocol import QPInstance, QPStructure
+from mpc_privacy_plant.errors import DenseMechanismError  # defined with the project's other errors
 from mpc_privacy_plant.mechanisms.epochs import EpochBook, KeyIdentity, UnknownInstanceError
 from mpc_privacy_plant.mechanisms.keys import (
     DenseKey,
@@ -68,94 +71,12 @@ __all__ = [
     "DenseMechanism",
     "DenseMechanismError",
     "DenseMechanismProtocol",
-    "QPInstance",
-    "QPStructure",
     "Recovered",
     "UnknownInstanceError",
-    "cloud_qp_data",
     "relative_error",
 ]
 
 log = logging.getLogger(__name__)
-
-
-class DenseMechanismError(ValueError):
-    """Bad use of a dense mechanism (shapes, options); messages never contain key values."""
-
-
-@dataclass(frozen=True)
-class QPStructure:
-    """What the cloud receives once per key epoch.
-
-    ``H`` ``(nv, nv)``, ``G`` ``(c, nv)`` (``c = 0`` without constraints). ``F`` ``(n, nv)`` is
-    present only when the mechanism sends ``F`` (``dense_full``, ``send_F=True``); ``W`` ``(c,)``
-    and ``O`` ``(c, n)`` only for ``dense_full``. ``key_id`` is the public identifier of the
-    epoch's key (0: none given).
-    """
-
-    mechanism: str
-    epoch: int
-    H: Array
-    G: Array
-    F: Array | None = None
-    W: Array | None = None
-    O: Array | None = None
-    key_id: int = 0
-
-    @property
-    def n_variables(self) -> int:
-        """Number of decision variables ``nv``."""
-        return int(self.H.shape[0])
-
-    @property
-    def n_constraints(self) -> int:
-        """Number of inequality rows ``c``."""
-        return int(self.G.shape[0])
-
-
-@dataclass(frozen=True)
-class QPInstance:
-    """What the cloud receives per MPC step ``index`` (key epoch ``epoch``).
-
-    Either ``f`` ``(nv,)`` (``f̃`` or ``Fᵀx₀``) or ``x0`` ``(n,)`` (when ``F`` was sent);
-    ``e`` ``(c,)`` is the right-hand side (``None`` for ``dense_full``, where the cloud forms
-    ``W + Ox₀`` itself). ``key_id`` is the identifier of the key (and structure) it belongs to.
-    """
-
-    index: int
-    epoch: int
-    f: Array | None = None
-    e: Array | None = None
-    x0: Array | None = None
-    key_id: int = 0
-
-
-def cloud_qp_data(structure: QPStructure, instance: QPInstance) -> tuple[Array, Array, Array, Array]:
-    """The QP ``(H, q, G, b)`` the cloud solves, built from cloud-visible data only.
-
-    ``q = f`` or ``Fᵀx₀``; ``b = e`` or ``W + Ox₀`` (eq:LQ_merged / eq:comp_trans).
-    """
-    if structure.epoch != instance.epoch:
-        raise DenseMechanismError(
-            f"instance {instance.index} belongs to epoch {instance.epoch}, structure is epoch {structure.epoch}"
-        )
-    if structure.key_id != instance.key_id:
-        raise DenseMechanismError(
-            f"instance {instance.index} belongs to key {instance.key_id:016x}, structure to key {structure.key_id:016x}"
-        )
-    if instance.f is not None:
-        q = instance.f
-    elif structure.F is not None and instance.x0 is not None:
-        q = structure.F.T @ instance.x0
-    else:
-        raise DenseMechanismError("instance carries neither f nor x0 with a structure F")
-    if instance.e is not None:
-        b = instance.e
-    elif structure.W is not None and structure.O is not None and instance.x0 is not None:
-        b = structure.W + structure.O @ instance.x0
-    else:
-        raise DenseMechanismError("instance carries no right-hand side and the structure no (W, O)")
-    return structure.H, q, structure.G, b
 
 
 def relative_error(z: Array, z_ref: Array) -> float:
@@ -337,7 +258,7 @@ class DenseMechanism(KeyIdentity):
             e0 = key.row_scale * e0
             Oe = key.row_scale[:, None] * Oe
         structure = QPStructure(
-            mechanism=self.name, epoch=epoch, H=H_t, G=G_t,
+            mechanism=self.name, epoch=epoch, horizon=self.N, H=H_t, G=G_t,
             F=self.F if self.send in ("F", "full") else None,
             W=self.W if self.send == "full" else None,
             O=self.O if self.send == "full" else None, key_id=key_id,

@@ -28,6 +28,7 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc_privacy_plant.errors import UnknownInstanceError  # defined with the project's other errors
 from mpc_privacy_plant.mechanisms.keys import KeyGenerationError
 
 Array = NDArray[np.float64]
@@ -57,10 +58,6 @@ def new_key_id(exclude: Mapping[int, object] | set[int] | frozenset[int] = froze
         key_id = secrets.randbits(64)
         if key_id != 0 and key_id not in exclude:
             return key_id
-
-
-class UnknownInstanceError(ValueError, KeyError):
-    """``recover`` for an instance that was never issued or whose epoch has been forgotten."""
 
 
 class _Digestible(Protocol):

@@ -34,6 +34,9 @@ from typing import Any, Literal, NoReturn
 import numpy as np
 from numpy.typing import NDArray
 
+# defined with the project's other errors (mpc_privacy_plant.errors)
+from mpc_privacy_plant.errors import KeyGenerationError, KeySerialisationError, MechanismKeyError
+
 Array = NDArray[np.float64]
 DistributionName = Literal["paper", "orthogonal"]
 
@@ -58,18 +61,6 @@ __all__ = [
 
 #: Maximum number of redraws before :class:`KeyGenerationError` is raised.
 MAX_DRAWS = 100
-
-
-class MechanismKeyError(Exception):
-    """Base class of key errors (messages never contain key values)."""
-
-
-class KeyGenerationError(MechanismKeyError):
-    """No admissible key could be drawn (e.g. too many ill-conditioned draws)."""
-
-
-class KeySerialisationError(MechanismKeyError, TypeError):
-    """An attempt to pickle, copy or export a key object."""
 
 
 @dataclass(frozen=True)

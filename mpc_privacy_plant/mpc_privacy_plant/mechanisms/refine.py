@@ -24,6 +24,8 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
 
+from mpc_privacy_plant.errors import RefineError  # defined with the project's other errors
+
 Array = NDArray[np.float64]
 
 __all__ = ["KKTPolisher", "RefineError", "RefineResult"]
@@ -35,10 +37,6 @@ DEFAULT_TOL = 1e-8
 # Initial active-set threshold (relative to max(1, ‖b‖∞)): above the errors of a
 # well-conditioned cloud answer, below the smallest slack of clearly inactive rows.
 DEFAULT_ACTIVE_TOL = 1e-5
-
-
-class RefineError(ValueError):
-    """Malformed input to the polish (shapes, non-finite data)."""
 
 
 @dataclass(frozen=True)

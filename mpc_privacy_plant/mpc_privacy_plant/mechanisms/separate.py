@@ -54,14 +54,9 @@ from numpy.typing import NDArray
 
 from mpc_privacy_cloud.mpc.dense import DenseMPC
 from mpc_privacy_cloud.mpc.lti import is_observable
-from mpc_privacy_cloud.mpc.separate import (
-    SeparateCloudMPC,
-    SeparateHandshake,
-    SeparateInstance,
-    SeparateSolution,
-    monomial_indices,
-    monomials,
-)
+from mpc_privacy_cloud.mpc.separate import SeparateCloudMPC, monomial_indices, monomials
+from mpc_privacy_cloud.protocol import SeparateHandshake, SeparateInstance, SeparateSolution
+from mpc_privacy_plant.errors import SeparateMechanismError  # defined with the project's other errors
 from mpc_privacy_plant.mechanisms.dense import Recovered
 from mpc_privacy_plant.mechanisms.epochs import EpochBook, KeyIdentity
 from mpc_privacy_plant.mechanisms.keys import (
@@ -92,10 +87,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-class SeparateMechanismError(ValueError):
-    """Bad use of a separate-form mechanism; messages never contain key values."""
 
 
 @dataclass(frozen=True)
@@ -180,10 +171,10 @@ def monomial_substitution(M: Array, degree: int) -> Array:
     return Pi
 
 
-def handshake_from_key(model: _PlainModel, key: SeparateKey, *, mechanism: str, degree: int,
+def handshake_from_key(model: _PlainModel, key: SeparateKey, *, mechanism: str, degree: int, horizon: int,
                        key_id: int = 0) -> SeparateHandshake:
     """The transformed problem for ``key`` (eq:lin_transformed … eq:non_tr_cost), as a handshake
-    labelled with the public key identifier ``key_id``.
+    for the horizon ``horizon`` labelled with the public key identifier ``key_id``.
 
     With ``[x; u] = L ψ``, ``ψ = [x̃; ũ; Z(x̃); 1]``::
 
@@ -223,7 +214,7 @@ def handshake_from_key(model: _PlainModel, key: SeparateKey, *, mechanism: str, 
     LP = np.hstack([Tl, r_x[:, None]])
     du, dy = key.d_u, key.d_y
     return SeparateHandshake(
-        mechanism=mechanism, epoch=key.epoch, degree=degree,
+        mechanism=mechanism, epoch=key.epoch, degree=degree, horizon=int(horizon),
         A=dyn[:, :nt], B=dyn[:, nt:nt + mt], C=key.S @ C @ Tl,
         c_x=dyn[:, -1], c_y=key.S @ C @ r_x + key.r3, E_z=dyn[:, nt + mt:nt + mt + z],
         M=0.5 * (M_t + M_t.T), P=LP.T @ model.P @ LP,
@@ -330,7 +321,8 @@ class SeparateMechanism(KeyIdentity):
     def _new_epoch(self, epoch: int, key_id: int) -> tuple[SeparateKey, SeparateHandshake]:
         """Key epoch ``epoch``: a fresh key and its handshake, labelled ``key_id``."""
         key = self._epochs.fresh(lambda: self._draw_key(epoch))
-        return key, handshake_from_key(self.plain, key, mechanism=self.name, degree=self.degree, key_id=key_id)
+        return key, handshake_from_key(self.plain, key, mechanism=self.name, degree=self.degree, horizon=self.N,
+                                     key_id=key_id)
 
     def rekey(self) -> SeparateHandshake:
         """Start a new key epoch; returns its cloud-visible handshake."""
