@@ -18,6 +18,8 @@ from typing import Any
 
 from launch import LaunchDescription
 
+from mpc_privacy_cloud.ros.domains import resolve_domain_id
+
 
 def _session() -> Any:
     """``session.launch.py`` of this directory, as a module (its pieces: arguments, nodes, handlers)."""
@@ -36,8 +38,6 @@ CLOUD_HOST_ARGUMENTS = ("solver", "bag_path", "record", "eavesdrop", "cloud_doma
 
 def generate_launch_description() -> LaunchDescription:
     """Cloud, eavesdropper and cloud-side recorder on the cloud domain."""
-    from mpc_privacy_cloud.ros.domains import resolve_domain_id
-
     session = _session()
     domains = {"cloud_domain_id": str(resolve_domain_id())}  # ROS_DOMAIN_ID, else a free one
     return LaunchDescription([*session.declare_arguments(CLOUD_HOST_ARGUMENTS, domains=domains),

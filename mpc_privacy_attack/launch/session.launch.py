@@ -46,6 +46,10 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import LifecycleNode, Node
 from launch_ros.parameter_descriptions import ParameterValue
 
+from mpc_privacy_cloud.qp import QP_BACKENDS
+from mpc_privacy_cloud.ros.domains import DISCOVERY_RANGES, PROFILE_ENV_VARS, loopback_profile, resolve_domain_pair
+from mpc_privacy_plant.mechanisms import MECHANISMS
+
 #: launch argument -> (package, node whose YAML file holds the default, parameter, type, description)
 ARGUMENTS: dict[str, tuple[str, str, str, type, str]] = {
     "model_file": ("mpc_privacy_plant", "plant", "model_file", str,
@@ -98,16 +102,10 @@ def _choices(argument: str) -> list[str] | None:
     if argument == "scenario":
         return ["", "authors", "paper"]
     if argument == "solver":
-        from mpc_privacy_cloud.qp import QP_BACKENDS
-
         return list(QP_BACKENDS)
     if argument == "mechanism":
-        from mpc_privacy_plant.mechanisms import MECHANISMS
-
         return list(MECHANISMS)
     if argument == "cloud_discovery_range":
-        from mpc_privacy_cloud.ros.domains import DISCOVERY_RANGES
-
         return list(DISCOVERY_RANGES)
     if argument in SWITCHES:
         return ["true", "false"]
@@ -123,8 +121,6 @@ def default_domains() -> dict[str, str]:
 
     The launch process holds the claims (:mod:`mpc_privacy_cloud.ros.domains`) while it runs.
     """
-    from mpc_privacy_cloud.ros.domains import resolve_domain_pair
-
     plant, cloud = resolve_domain_pair()
     return {"plant_domain_id": str(plant), "cloud_domain_id": str(cloud)}
 
@@ -154,8 +150,6 @@ def _value(argument: str) -> ParameterValue:
 def plant_env() -> dict[Any, Any]:
     """Environment of a plant-side process: the plant domain, this host only (discovery LOCALHOST, no
     static peer, and a Fast DDS profile whose only transports are UDP on 127.0.0.1 and shared memory)."""
-    from mpc_privacy_cloud.ros.domains import PROFILE_ENV_VARS, loopback_profile
-
     return {"ROS_DOMAIN_ID": LaunchConfiguration("plant_domain_id"), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
             "ROS_STATIC_PEERS": "", PROFILE_ENV_VARS[0]: str(loopback_profile())}
 

@@ -17,12 +17,21 @@ No rclpy import.
 
 from __future__ import annotations
 
+import shutil
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from struct import error as struct_error
 from typing import Any
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+from rosbags.highlevel import AnyReader
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from mpc_privacy_attack.errors import BagError  # defined with the project's other errors
 from mpc_privacy_cloud.protocol import CloudAnswer, CloudView, QPInstance, QPStructure, SeparateHandshake
@@ -61,15 +70,13 @@ def bag_parts(path: Path | str | Sequence[Path | str]) -> list[Path]:
 
 def _msg_dir() -> Path:
     """The installed ``.msg`` files of mpc_privacy_msgs (share/mpc_privacy_msgs/msg)."""
-    from ament_index_python.packages import get_package_share_directory
+    from ament_index_python.packages import get_package_share_directory  # noqa: PLC0415 -- ament_index_python only where the installed .msg files are needed (bags read offline without ROS)
 
     return Path(get_package_share_directory("mpc_privacy_msgs")) / "msg"
 
 
 def session_typestore() -> Any:
     """A Jazzy typestore with the mpc_privacy_msgs types registered from their ``.msg`` files."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
     store = get_typestore(Stores.ROS2_JAZZY)
     types: dict[str, Any] = {}
     for path in sorted(_msg_dir().glob("*.msg")):
@@ -79,8 +86,6 @@ def session_typestore() -> Any:
 
 
 def _qos(latched: bool) -> Any:
-    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
-
     zero = QosTime(0, 0)
     return Qos(QosHistory.KEEP_LAST, 1 if latched else 100, QosReliability.RELIABLE,
                QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
@@ -91,8 +96,6 @@ class SessionBagWriter:
     """Write every session topic to an MCAP rosbag2 bag at ``path`` (which must not exist)."""
 
     def __init__(self, path: Path | str, *, topic_types: dict[str, str] | None = None) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
         self.path = Path(path)
         if self.path.exists():
             raise BagError(f"{self.path} exists already; a bag is never overwritten")
@@ -204,10 +207,6 @@ def recover_bag(path: Path | str, out: Path | str) -> Recovery:
     :class:`SessionBagWriter`. The returned :class:`Recovery` says exactly how many messages per
     topic survived and how many bytes at the end of the file were lost.
     """
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
-
     path, out = Path(path), Path(out)
     parts = bag_parts(path)
     if parts != [path]:  # a session bag directory: each side into out/<side>, the figures added up
@@ -252,8 +251,6 @@ def recover_bag(path: Path | str, out: Path | str) -> Recovery:
 
 def _copy_bag(path: Path, out: Path) -> Recovery:
     """A closed part of a session bag directory, copied as it is (nothing lost) next to recovered ones."""
-    import shutil
-
     shutil.copytree(path, out)
     size = sum(f.stat().st_size for f in path.glob("*.mcap"))
     return Recovery(source=path, bag=out, messages={}, file_bytes=size, readable_bytes=size, lost_bytes=0,
@@ -283,8 +280,6 @@ def read_session(path: Path | str | Sequence[Path | str]) -> SessionData:
     dimensions, see :func:`_view` and :func:`_consistent`). Only a bag that cannot be opened or
     read at all raises :class:`BagError`.
     """
-    from rosbags.highlevel import AnyReader
-
     parts = bag_parts(path)
     for part in parts:
         if not part.exists():

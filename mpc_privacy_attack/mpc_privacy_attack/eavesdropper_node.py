@@ -43,6 +43,8 @@ from mpc_privacy_cloud.ros.msg_convert import (
     structure_from_msg,
 )
 from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, non_negative
+from mpc_privacy_msgs.msg import AttackEstimate, QPInstance, QPSolution, QPStructure, SeparateHandshake
+from mpc_privacy_plant.models import load_model
 
 #: Estimates and refusals kept in :attr:`EavesdropperNode.published` / ``refused`` (the newest;
 #: an estimate with its Â, B̂ and residuals is about 1 KiB, and Theorem 6 gives one per step).
@@ -81,11 +83,7 @@ class EavesdropperNode(Node):
         self.core = EavesdropperCore(n=n)
         self.truth = None
         if self.params["ground_truth_model_file"]:
-            from mpc_privacy_plant.models import load_model
-
             self.truth = load_model(self.params["ground_truth_model_file"])
-        from mpc_privacy_msgs.msg import AttackEstimate, QPInstance, QPSolution, QPStructure, SeparateHandshake
-
         self._msg = AttackEstimate
         self._pub = self.create_publisher(AttackEstimate, topics.ATTACK_ESTIMATE, topics.stream_qos())
         handlers = (

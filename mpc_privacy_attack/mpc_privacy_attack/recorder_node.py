@@ -35,6 +35,7 @@ the cloud topics exist on the cloud domain; the plant waits for the plant-side r
 
 from __future__ import annotations
 
+import importlib
 import queue
 import sys
 import threading
@@ -44,7 +45,10 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from rclpy.exceptions import InvalidHandle
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from std_msgs.msg import Bool
 
 from mpc_privacy_attack.bag import BagError, SessionBagWriter
 from mpc_privacy_cloud.ros import topics
@@ -71,8 +75,6 @@ SIDES: dict[str, tuple[str, ...]] = {"all": tuple(topics.SESSION_TOPICS), "plant
 
 def message_class(msgtype: str) -> Any:
     """The Python class of ``package/msg/Type``."""
-    import importlib
-
     package, _, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{package}.msg"), name)
 
@@ -131,8 +133,6 @@ class RecorderNode(Node):
                                      topics.recorder_qos(topic), raw=True)
             for topic, msgtype in topics.SESSION_TOPICS.items() if topic in SIDES[self.side]]
         self._by_topic = {sub.topic_name: sub for sub in self._subs}
-        from std_msgs.msg import Bool
-
         self._ready_msg = Bool
         # The plant waits for /recorder/ready on its own domain; on the cloud domain no status topic exists.
         self._ready_pub = (None if self.side == "cloud"
@@ -187,9 +187,6 @@ class RecorderNode(Node):
 
     def _drain(self) -> None:
         """Take what DDS delivered and the executor has not taken yet (at close), and queue it."""
-        from rclpy.exceptions import InvalidHandle
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-
         for sub in self._subs:
             while self.drained < MAX_DRAIN:
                 try:

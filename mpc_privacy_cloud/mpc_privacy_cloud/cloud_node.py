@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 
 from mpc_privacy_cloud.protocol import AnswerStatus, CloudAnswer
 from mpc_privacy_cloud.qp import DEFAULT_EPS, QP_BACKENDS
@@ -27,6 +28,7 @@ from mpc_privacy_cloud.ros.msg_convert import (
 )
 from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, fraction, non_negative, one_of, positive
 from mpc_privacy_cloud.service import KEEP_KEYS, CloudService, StructureError
+from mpc_privacy_msgs.msg import QPInstance, QPSolution, QPStructure, SeparateHandshake
 
 __all__ = ["CloudNode", "answer_to_msg", "main"]  # answer_to_msg lives in msg_convert (kept importable here)
 
@@ -39,8 +41,6 @@ def reader_qos(topic: str):
     spans all writers of the topic: with depth 1, the structures of two proxies arriving together
     (a cloud that joins late receives both at once) would leave only one of them.
     """
-    from rclpy.qos import QoSProfile
-
     qos = topics.qos_for(topic)
     if topic not in topics.LATCHED_TOPICS:
         return qos
@@ -76,8 +76,6 @@ class CloudNode(Node):
                                     time_limit=budget if budget > 0 else None,
                                     direct_solve_method=self.params["direct_solve_method"],
                                     backend=self.params["solver"], refine=self.params["refine"])
-        from mpc_privacy_msgs.msg import QPInstance, QPSolution, QPStructure, SeparateHandshake
-
         self._pub = self.create_publisher(QPSolution, topics.QP_SOLUTION, topics.stream_qos())
         for msg_type, topic, handler in ((QPStructure, topics.QP_STRUCTURE, self._on_structure),
                                          (SeparateHandshake, topics.SEPARATE_HANDSHAKE, self._on_handshake),

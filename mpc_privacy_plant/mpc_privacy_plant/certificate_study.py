@@ -16,7 +16,9 @@ No rclpy. The keys stay inside the mechanisms; only errors, fractions and timing
 
 from __future__ import annotations
 
+import json
 import math
+import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
@@ -231,9 +233,6 @@ def format_rows(rows: Sequence[CertificateRow]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Print the table of :func:`measure_certificates` (``argv``: horizons, default 5 20 50 100)."""
-    import json
-    import sys
-
     args = list(sys.argv[1:] if argv is None else argv)
     horizons = tuple(int(a) for a in args) or (5, 20, 50, 100)
     rows = measure_certificates(horizons=horizons)

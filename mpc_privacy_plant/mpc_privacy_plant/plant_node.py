@@ -40,11 +40,14 @@ from functools import partial
 from typing import Any
 
 import numpy as np
+from rclpy.duration import Duration
 from rclpy.node import Node
+from std_msgs.msg import Bool
 
 from mpc_privacy_cloud.ros import topics
 from mpc_privacy_cloud.ros.main import guarded, run_node
 from mpc_privacy_cloud.ros.params import DYNAMIC, ParameterSet, in_range, non_negative, one_of, positive
+from mpc_privacy_msgs.msg import ControlInput, PlantState
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.plant_sim import PlantSimulator
 from mpc_privacy_plant.ring import TRIM_FRACTION, BoundedList
@@ -129,8 +132,6 @@ class PlantNode(Node):
         self.model = model
         self.sim = PlantSimulator(model)
         self.log = PlantLog(limit=history_limit(int(self.params["history"]), int(self.params["steps"])))
-        from mpc_privacy_msgs.msg import ControlInput, PlantState
-
         self._state_msg = PlantState
         self._source_hold = ControlInput.SOURCE_HOLD
         self._pub = self.create_publisher(PlantState, topics.PLANT_STATE, topics.stream_qos())
@@ -144,8 +145,6 @@ class PlantNode(Node):
         self._driven = False  # start() was called: the in-process driver vouches for discovery
         self.done = False
         self.finished = False  # run_node exits once this is true (after the last step)
-        from std_msgs.msg import Bool
-
         self._status: dict[str, bool] = {}  # latest /proxy/ready and /recorder/ready
         self._status_subs = [
             self.create_subscription(Bool, topic, partial(self._on_status, topic), topics.status_qos())
@@ -207,8 +206,6 @@ class PlantNode(Node):
             self.log.x.append(self.sim.x.copy())
             self.log.y.append(self.sim.y.copy())
             self.get_logger().info(f"plant finished {steps} steps ({self.log.holds} held inputs)")
-            from rclpy.duration import Duration
-
             # The last state reached the proxy (its input came back); let every other subscriber
             # (a recorder) acknowledge it too before the process ends (finished → run_node exits).
             self._pub.wait_for_all_acked(Duration(seconds=2.0))

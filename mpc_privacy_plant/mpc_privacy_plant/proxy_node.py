@@ -30,6 +30,7 @@ relay (:mod:`mpc_privacy_plant.relay_node`, which never holds the key), not dire
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections import Counter
@@ -38,7 +39,13 @@ from functools import wraps
 from pathlib import Path
 from typing import Any
 
-from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
+import rclpy
+import yaml
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecycleNode, LifecyclePublisher, State, TransitionCallbackReturn
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from std_msgs.msg import Bool
 
 from mpc_privacy_cloud.errors import MpcPrivacyError
 from mpc_privacy_cloud.protocol import QPStructure, SeparateHandshake
@@ -70,7 +77,15 @@ from mpc_privacy_cloud.ros.params import (
     one_of,
     positive,
 )
+from mpc_privacy_msgs.msg import (
+    ControlInput,
+    PlantState,
+    QPInstance,
+    QPSolution,
+)
 from mpc_privacy_msgs.msg import QPSolution as _Solution
+from mpc_privacy_msgs.msg import QPStructure as QPStructureMsg
+from mpc_privacy_msgs.msg import SeparateHandshake as SeparateHandshakeMsg
 from mpc_privacy_plant.mechanisms import MECHANISMS
 from mpc_privacy_plant.models import load_model
 from mpc_privacy_plant.proxy_core import (
@@ -223,8 +238,6 @@ class ProxyNode(LifecycleNode):
         Raises :class:`~mpc_privacy_cloud.ros.params.ParameterError` when ``plant_domain_id`` is not
         this node's domain or ``cloud_domain_id`` equals it.
         """
-        from rclpy.node import Node
-
         plant = self.context.get_domain_id()
         wanted_plant, cloud = int(self.params["plant_domain_id"]), int(self.params["cloud_domain_id"])
         if wanted_plant >= 0 and wanted_plant != plant:
@@ -241,8 +254,6 @@ class ProxyNode(LifecycleNode):
             self.get_logger().warning("one DDS domain for plant and cloud: every node on it reads the plant's states "
                                       "and inputs (set cloud_domain_id for the two-domain gateway)")
             return
-        from rclpy.parameter import Parameter
-
         # No service at all on the cloud domain: no parameters, no type descriptions (rcl's
         # ~/get_type_description, on unless this parameter says otherwise), no /rosout.
         self.cloud_node = Node(self.get_name(), namespace=self.get_namespace(), context=cloud_context,
@@ -276,8 +287,6 @@ class ProxyNode(LifecycleNode):
         """A lifecycle publisher of the cloud-facing node (managed by this node's transitions)."""
         if self.cloud_node is self:
             return self.create_lifecycle_publisher(msg_type, topic, qos)
-        from rclpy.lifecycle import LifecyclePublisher
-
         pub = self.cloud_node.create_publisher(msg_type, topic, qos, publisher_class=LifecyclePublisher)
         self.add_managed_entity(pub)
         return pub
@@ -290,8 +299,6 @@ class ProxyNode(LifecycleNode):
         unconfigured), which ends the executor's spin and so the process. The request is refused
         and counted in :attr:`refused_transitions` instead (rcl_lifecycle logs the warning itself).
         """
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-
         service = self._service_change_state
         serve = service.callback
 
@@ -317,15 +324,6 @@ class ProxyNode(LifecycleNode):
     @_transition("configure")
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         """Load the model, create the key (ProxyCore), the lifecycle publishers and the subscriptions."""
-        from mpc_privacy_msgs.msg import (
-            ControlInput,
-            PlantState,
-            QPInstance,
-            QPSolution,
-            QPStructure,
-            SeparateHandshake,
-        )
-
         # A file parameter that cannot be used is named with its value, as a refused parameter is.
         try:
             model = self._model or load_model(self.params["model_file"] or None,
@@ -344,13 +342,11 @@ class ProxyNode(LifecycleNode):
         except MpcPrivacyError as exc:  # the project's refusal (mechanism, key); a numpy error is a bug: counted
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
-        self._structure_pub = self._cloud_publisher(QPStructure, topics.QP_STRUCTURE, topics.structure_qos())
-        self._handshake_pub = self._cloud_publisher(SeparateHandshake, topics.SEPARATE_HANDSHAKE,
+        self._structure_pub = self._cloud_publisher(QPStructureMsg, topics.QP_STRUCTURE, topics.structure_qos())
+        self._handshake_pub = self._cloud_publisher(SeparateHandshakeMsg, topics.SEPARATE_HANDSHAKE,
                                                     topics.structure_qos())
         self._instance_pub = self._cloud_publisher(QPInstance, topics.QP_INSTANCE, topics.stream_qos())
         self._control_pub = self.create_lifecycle_publisher(ControlInput, topics.PLANT_CONTROL, topics.stream_qos())
-        from std_msgs.msg import Bool
-
         self._ready_pub = self.create_lifecycle_publisher(Bool, topics.PROXY_READY, topics.status_qos())
         self._ready_state = None
         self._ever_ready = False
@@ -414,8 +410,6 @@ class ProxyNode(LifecycleNode):
         else:
             ready = self._solution_sub.get_publisher_count() > 0 and self._instance_pub.get_subscription_count() > 0
         if ready != self._ready_state:
-            from std_msgs.msg import Bool
-
             if ready or self._ready_state is not None:
                 self.get_logger().info(f"{topics.PROXY_READY}: {'a cloud has matched' if ready else 'no cloud'}")
             self._ready_state = ready
@@ -429,8 +423,6 @@ class ProxyNode(LifecycleNode):
             self.core.forget_waiting()
         self._deferred_state = None
         if self._ready_pub is not None and self._ready_pub.is_activated:  # latched: a late plant reads it
-            from std_msgs.msg import Bool
-
             self._ready_pub.publish(Bool(data=False))
         self._ready_state = None
         self.get_logger().info("deactivated: nothing is published until activate (the key is kept)")
@@ -468,8 +460,6 @@ class ProxyNode(LifecycleNode):
             self.cloud_node.destroy_node()
         self.cloud_node = None
         if self._owned_cloud_context is not None:
-            import rclpy
-
             rclpy.try_shutdown(context=self._owned_cloud_context)
             self._owned_cloud_context = None
         super().destroy_node()
@@ -594,8 +584,6 @@ class ProxyNode(LifecycleNode):
             self._decide(decision)
 
     def _decide(self, decision: Decision) -> None:
-        from mpc_privacy_msgs.msg import ControlInput
-
         self.decisions.append(decision)
         msg = ControlInput(step=decision.step, source=0 if decision.source == SOURCE_MPC else 1)
         msg.header.stamp = self.get_clock().now().to_msg()
@@ -611,8 +599,6 @@ def _start_parameters(args: list[str], names: tuple[str, ...], node_name: str = 
     before (it is the context's domain). Params files: the sections ``/**``, ``**``, ``/*``,
     ``node_name`` and ``/node_name``; values are YAML, like rcl's.
     """
-    import yaml
-
     out: dict[str, Any] = {}
     keys = ("/**", "**", "/*", node_name, f"/{node_name}")
     i, in_ros = 0, False
@@ -645,8 +631,6 @@ def main(args: list[str] | None = None) -> int:
     ``LOCALHOST`` and no static peer, whatever the environment says; the node makes the cloud side's
     context from its parameters (:meth:`ProxyNode._open_cloud_side`).
     """
-    import os
-
     start = _start_parameters(list(sys.argv[1:] if args is None else args), ("plant_domain_id",))
     plant = start.get("plant_domain_id", -1)
     if isinstance(plant, int) and not isinstance(plant, bool) and 0 <= plant <= LARGEST_VALID_DOMAIN:

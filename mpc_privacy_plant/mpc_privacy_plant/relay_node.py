@@ -34,6 +34,7 @@ the peer on the connecting side only; see the README's note on the link).
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import shutil
 import socket
@@ -47,6 +48,16 @@ from pathlib import Path
 from typing import Any
 
 import mpc_privacy_cloud.ros.topics as topics
+from mpc_privacy_cloud.ros.domains import LARGEST_VALID_DOMAIN
+from mpc_privacy_cloud.ros.main import EXIT_BAD_PARAMETER, POLL_SECONDS, confine_discovery, handle_stop_signals
+from mpc_privacy_cloud.ros.transport import (
+    PROFILE_ENV_VARS,
+    ProfileError,
+    check_profile,
+    cloud_link_env,
+    guard_environment,
+    loopback_env,
+)
 
 #: Topics the relay carries, proxy to cloud and cloud to proxy (their index is the frame's tag).
 UPLINK = (topics.QP_STRUCTURE, topics.SEPARATE_HANDSHAKE, topics.QP_INSTANCE)
@@ -60,8 +71,6 @@ MAX_FRAME = 256 * 1024 * 1024
 
 
 def _msg_class(topic: str) -> Any:
-    import importlib
-
     package, _, name = topics.SESSION_TOPICS[topic].partition("/msg/")
     return getattr(importlib.import_module(f"{package}.msg"), name)
 
@@ -194,9 +203,7 @@ def _reader(channel: FrameChannel, side: RelaySide, on_status: Callable[[], None
 
 
 def _spin(node: Any, context: Any, stop: Callable[[], bool], done: threading.Event) -> None:
-    from rclpy.executors import SingleThreadedExecutor
-
-    from mpc_privacy_cloud.ros.main import POLL_SECONDS
+    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415 -- rclpy only after main() installed the stop-signal handlers
 
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
@@ -212,16 +219,16 @@ def run_side(side_name: str, domain: int, sock: socket.socket, stop: Callable[[]
 
     Returns counters: frames sent and received, forward errors, reader errors.
     """
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
+    import rclpy  # noqa: PLC0415 -- rclpy only after main() installed the stop-signal handlers
+    from rclpy.context import Context  # noqa: PLC0415 -- rclpy only after main() installed the stop-signal handlers
+    from rclpy.signals import SignalHandlerOptions  # noqa: PLC0415 -- rclpy only after main() installed the stop-signal handlers
 
     context = Context()
     rclpy.init(context=context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
     channel = FrameChannel(sock)
     done = threading.Event()
     errors: list[str] = []
-    from rclpy.node import Node
+    from rclpy.node import Node  # noqa: PLC0415 -- rclpy only after main() installed the stop-signal handlers
 
     node = Node(f"cloud_link_relay_{side_name}", context=context)
     try:
@@ -279,19 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: the loop side, which starts the link side as a child process."""
-    from mpc_privacy_cloud.ros.domains import LARGEST_VALID_DOMAIN
-    from mpc_privacy_cloud.ros.main import EXIT_BAD_PARAMETER, confine_discovery, handle_stop_signals
-    from mpc_privacy_cloud.ros.transport import (
-        PROFILE_ENV_VARS,
-        ProfileError,
-        check_profile,
-        cloud_link_env,
-        guard_environment,
-        loopback_env,
-    )
-
     if argv is None:
-        from rclpy.utilities import remove_ros_args
+        from rclpy.utilities import remove_ros_args  # noqa: PLC0415 -- rclpy only after main() installed the stop-signal handlers
 
         argv = remove_ros_args(sys.argv)[1:]  # launch_ros appends --ros-args ...
     args = build_parser().parse_args(argv)

@@ -422,6 +422,16 @@ def _session_over_link(link: NetnsLink, tmp: Path, name: str, relay_xml: Path, c
     if plain:  # the relay refuses a profile without TLS unless told that it is meant (the control run)
         relay_env["MPC_PRIVACY_LINK_PLAIN"] = "1"
     relay = _start(_relay_cmd(link.ns_a, LOOP_DOMAIN, link_domain, relay_xml), relay_env, tmp / f"{name}-relay.log")
+    if observers and "recorder" in observers:
+        # The cloud-side recorder is a late joiner like any DDS subscriber (volatile instances): it
+        # holds every instance only if it has matched the relay's publishers before the first one.
+        # The plant waits for the plant-side recorder (/recorder/ready); the cloud host's recorder
+        # says so in its log, read here before the session starts.
+        log = tmp / f"{name}-recorder.log"
+        deadline = time.monotonic() + 90.0
+        while "recorder ready" not in (log.read_text() if log.exists() else ""):
+            assert time.monotonic() < deadline, f"the cloud-side recorder never matched the link: {log.read_text()}"
+            time.sleep(0.1)
     # The plant host's processes on 127.0.0.1 only (the loopback profile: rmw's LOCALHOST would leave
     # the plant domain and the proxy's cloud side reachable by a peer that names this host).
     session_env = {**_loop_env(LOOP_DOMAIN), **loopback_env(tmp / "loopback.xml", {})}

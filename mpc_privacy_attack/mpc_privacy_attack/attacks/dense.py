@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from mpc_privacy_cloud.mpc.dense import markov_blocks
 
 from ._linalg import as_matrix, full_rank_solve, rel_residual, sym
+from .cost_set import cost_uncertainty_set
 from .ho_kalman import ho_kalman
 from .result import AttackRefused, AttackResult, gap_rank
 
@@ -197,7 +198,6 @@ def theorem2_full(H: object, F: object, G: object, W: object, O: object, N: int,
         preconditions={"N > n": True, "A nonsingular": True, "R > 0": bool(np.linalg.eigvalsh(R)[0] > 0)},
     )
     if with_cost_set:
-        from .cost_set import cost_uncertainty_set
         cs = cost_uncertainty_set(A, B, R, Hm, Fm, N)
         res.estimates.update({"Q_hat": cs.estimates["Q_hat"], "P_hat": cs.estimates["P_hat"]})
         res.diagnostics["cost_set"] = cs.diagnostics
@@ -273,7 +273,6 @@ class Theorem3Stream:
             preconditions={"I >= n+1": True, "rank X0 L = n": True, **self.lemma1.preconditions},
         )
         if with_cost_set:
-            from .cost_set import cost_uncertainty_set
             cs = cost_uncertainty_set(A_t, B_t, R, self.H, F_t, N)
             res.estimates.update({"Q_t": cs.estimates["Q_hat"], "P_t": cs.estimates["P_hat"]})
             res.diagnostics["cost_set"] = cs.diagnostics

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import solve_discrete_lyapunov
 from scipy.optimize import linear_sum_assignment
 
 from mpc_privacy_cloud.mpc.dense import markov_blocks
@@ -110,8 +111,6 @@ def similarity_residual(A: object, B: object, A_hat: object, B_hat: object) -> f
 
 def epsilon_Y(A: object, Q: object, P: object, N: int) -> float:
     """ε_Y = ‖Ȳ − Y_N‖_F / ‖Ȳ‖_F with ``Y_N = Σ_{i<N}(Aᵀ)^iQA^i + (Aᵀ)^NPA^N`` and ``AᵀȲA − Ȳ = −Q`` (eq:Y_infty)."""
-    from scipy.linalg import solve_discrete_lyapunov
-
     A_, Q_, P_ = (np.asarray(x, dtype=np.float64) for x in (A, Q, P))
     Ybar = solve_discrete_lyapunov(A_.T, Q_)
     AN = np.linalg.matrix_power(A_, N)

@@ -28,10 +28,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rosbags.highlevel import AnyReader
 
-from mpc_privacy_attack.bag import SessionData, bag_parts, needs_recovery, read_session, recover_bag
+from mpc_privacy_attack.bag import BagError, SessionData, bag_parts, needs_recovery, read_session, recover_bag
 from mpc_privacy_attack.eavesdropper_core import EavesdropperCore, Estimate, evaluate
 from mpc_privacy_attack.eigen_format import eig_pairs, format_eigenvalues
+from mpc_privacy_attack.studies import plots
 from mpc_privacy_attack.studies.report_html import write_analyze_html
 from mpc_privacy_cloud.ros import topics
 from mpc_privacy_plant.models import PlantModel
@@ -88,8 +90,6 @@ def compare_with_live(estimates: list[Estimate], live: list[dict[str, Any]]) -> 
 
 def plant_side(part: Path) -> bool:
     """Is the bag ``part`` a plant-side recording (issue 14: only ``/plant/*`` topics, no cloud topic)?"""
-    from rosbags.highlevel import AnyReader
-
     with AnyReader([part]) as reader:
         recorded = {c.topic for c in reader.connections}
     return bool(recorded) and recorded <= {topics.PLANT_STATE, topics.PLANT_CONTROL}
@@ -123,8 +123,6 @@ def analyze_bag(bag: Path | str | Sequence[Path | str], out: Path | str, *, trut
         loop = read_session(truth_parts)
         data.states, data.inputs = loop.states, loop.inputs
     if not data.structures and not data.handshakes:
-        from mpc_privacy_attack.bag import BagError
-
         raise BagError(f"{bag}: the bag holds no QP structure: nothing the cloud saw can be analysed")
     replay_errors: dict[str, dict[str, int]] = {}
     core, estimates = replay(data, errors=replay_errors)
@@ -183,8 +181,6 @@ def _staged(parts: list[Path], stage: Path) -> Path:
         shutil.rmtree(stage)
     stage.mkdir(parents=True)
     if len(parts) != 2:
-        from mpc_privacy_attack.bag import BagError
-
         raise BagError(f"{' + '.join(map(str, parts))}: an unclosed bag among more than two cannot be recovered "
                        "together; recover each with recover_bag()")
     for part in parts:
@@ -198,8 +194,6 @@ def _figures(data: SessionData, core: EavesdropperCore, series: dict[str, tuple[
              truth: PlantModel | None, out: Path) -> tuple[list[str], dict[str, str]]:
     """Draw the analysis figures; returns the files written and, per figure not drawn, why
     (a :class:`~mpc_privacy_attack.studies.plots.PlotError`: the data cannot be plotted)."""
-    from mpc_privacy_attack.studies import plots
-
     made: list[Path] = []
     failed: dict[str, str] = {}
 

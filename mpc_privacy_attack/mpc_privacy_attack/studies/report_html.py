@@ -29,6 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import jinja2
+import matplotlib
+import numpy as np
+
+from mpc_privacy_attack.eigen_format import format_eigenvalues
+from mpc_privacy_attack.studies.plant_classes import PLANT_CLASSES
 
 __all__ = ["MAX_CELL_ROWS", "render", "write_analyze_html", "write_study_html"]
 
@@ -129,7 +134,7 @@ def _text(value: Any) -> Cell:
 
 def _png(fig: Any, alt: str, caption: str) -> Figure:
     """A matplotlib figure as an inline PNG (then closed)."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415 -- pyplot only after _pyplot() set the Agg backend
 
     buf = io.BytesIO()
     dpi = 100
@@ -152,10 +157,8 @@ def _png_file(path: Path, caption: str) -> Figure | None:
 
 
 def _pyplot() -> Any:
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415 -- pyplot only after matplotlib.use('Agg') (no GUI backend chosen at import)
 
     return plt
 
@@ -169,8 +172,6 @@ def _success_plot(groups: Sequence[dict[str, Any]]) -> Figure | None:
     mechs = sorted({str(g["mechanism"]) for g in groups})
     if not plants or not mechs:
         return None
-    import numpy as np
-
     plt = _pyplot()
     grid = np.full((len(plants), len(mechs)), np.nan)
     notes: dict[tuple[int, int], str] = {}
@@ -198,8 +199,6 @@ def _error_plot(rows: Sequence[dict[str, Any]]) -> Figure | None:
     ok = [r for r in rows if r.get("status") == "ok"]
     if not ok:
         return None
-    import numpy as np
-
     plt = _pyplot()
     plants = sorted({str(r["plant"]) for r in ok})
     mechs = sorted({str(r["mechanism"]) for r in ok})
@@ -230,8 +229,6 @@ def _error_plot(rows: Sequence[dict[str, Any]]) -> Figure | None:
 
 def write_study_html(summary: dict[str, Any], rows: Sequence[dict[str, Any]], out_path: str | Path) -> Path:
     """Write the study report (module docstring) from ``summary.json``'s dict and the table rows."""
-    from mpc_privacy_attack.studies.plant_classes import PLANT_CLASSES
-
     spec = summary.get("spec") or {}
     run = summary.get("run") or {}
     tol = summary.get("success_tol")
@@ -316,8 +313,6 @@ def write_study_html(summary: dict[str, Any], rows: Sequence[dict[str, Any]], ou
 
 
 def _eig_text(pairs: Any) -> str:
-    from mpc_privacy_attack.eigen_format import format_eigenvalues
-
     try:
         return format_eigenvalues(pairs or [], sort=True)
     except (TypeError, ValueError):

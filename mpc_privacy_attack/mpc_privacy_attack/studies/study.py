@@ -56,6 +56,7 @@ import csv
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 import socket
@@ -70,6 +71,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from threadpoolctl import threadpool_limits
 
 from mpc_privacy_attack.errors import AttackError
 
@@ -201,8 +203,8 @@ def _seeds(value: object) -> tuple[int, ...]:
 
 
 def _plant(entry: object, base: Path, index: int) -> PlantSpec:
-    from mpc_privacy_attack.studies.plant_classes import PLANT_CLASSES
-    from mpc_privacy_plant.models import ModelFileError, load_model, model_to_dict
+    from mpc_privacy_attack.studies.plant_classes import PLANT_CLASSES  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
+    from mpc_privacy_plant.models import ModelFileError, load_model, model_to_dict  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
     where = f"plants[{index}]"
     if not isinstance(entry, dict):
@@ -242,7 +244,7 @@ def parse_spec(data: object, *, base: Path = Path(".")) -> StudySpec:
 
     ``base``: directory model-file paths are relative to. Raises :class:`StudyError`.
     """
-    from mpc_privacy_plant.mechanisms import MECHANISMS
+    from mpc_privacy_plant.mechanisms import MECHANISMS  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
     if not isinstance(data, dict):
         raise StudyError(f"a study spec is a mapping, got {type(data).__name__}")
@@ -338,8 +340,8 @@ def _seed(seed: int, *words: str) -> int:
 
 def _plant_of(cell: Cell) -> tuple[Any, str | None, int, int, np.ndarray]:
     """The cell's model, its class, minimal order, relative degree and the minimal spectrum."""
-    from mpc_privacy_attack.studies.plant_classes import make_plant
-    from mpc_privacy_plant.models import model_from_dict
+    from mpc_privacy_attack.studies.plant_classes import make_plant  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
+    from mpc_privacy_plant.models import model_from_dict  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
     spec = cell.plant
     if spec.kind == "class":
@@ -355,7 +357,7 @@ def _plant_of(cell: Cell) -> tuple[Any, str | None, int, int, np.ndarray]:
 def _eig_errors(est_eig: np.ndarray, sign_ambiguous: bool, true_eig: np.ndarray) -> float:
     """Relative eigenvalue error (attacks.metrics.eig_error, min over the global sign when the
     attack leaves it open); a wrong count scores ``inf`` (a missing or extra eigenvalue is an error)."""
-    from mpc_privacy_attack.attacks.metrics import eig_error
+    from mpc_privacy_attack.attacks.metrics import eig_error  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
     if est_eig.size != true_eig.size or est_eig.size == 0:
         return math.inf
@@ -384,14 +386,14 @@ class _AttackTap:
     """
 
     def __init__(self) -> None:
-        from mpc_privacy_attack.eavesdropper_core import EavesdropperCore
+        from mpc_privacy_attack.eavesdropper_core import EavesdropperCore  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
         self.core = EavesdropperCore()
         self.estimates: list[Any] = []
 
     def __call__(self, traffic: Any) -> None:
-        from mpc_privacy_attack.system.pipeline import INSTANCE, STRUCTURE
-        from mpc_privacy_cloud.mpc.separate import SeparateHandshake
+        from mpc_privacy_attack.system.pipeline import INSTANCE, STRUCTURE  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
+        from mpc_privacy_cloud.mpc.separate import SeparateHandshake  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
         msg = traffic.message
         if traffic.kind == STRUCTURE:
@@ -405,8 +407,8 @@ class _AttackTap:
 
 def _compute(cell: Cell) -> dict[str, Any]:
     """Run the cell: the closed loop through the pipeline with the eavesdropper tap, then score."""
-    from mpc_privacy_attack.system.pipeline import Pipeline
-    from mpc_privacy_plant.proxy_core import ProxyCore
+    from mpc_privacy_attack.system.pipeline import Pipeline  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
+    from mpc_privacy_plant.proxy_core import ProxyCore  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
     model, _, minimal_order, rel_degree, min_eig = _plant_of(cell)
     full_eig = np.linalg.eigvals(model.A)
@@ -462,8 +464,6 @@ def run_cell(cell: Cell) -> dict[str, Any]:
     """One cell's row (never raises): the result, or ``status: failed`` with the error and the last
     lines of its traceback. BLAS runs single-threaded (as in the rekey study) so a cell computes the
     same numbers in this process and in a worker."""
-    from threadpoolctl import threadpool_limits
-
     t0 = time.perf_counter()
     try:
         with threadpool_limits(limits=1, user_api="blas"), np.errstate(all="ignore"):
@@ -607,7 +607,7 @@ def _dask(run: Callable[[Any], dict[str, Any]], items: Sequence[Any], ids: Seque
           on_error: Callable[[Any, BaseException], dict[str, Any]]) -> Generator[dict[str, Any], None, None]:
     """Rows as the cluster finishes them (any order). A task that fails outside ``run`` (its worker
     died, the task could not be deserialised) is recorded by ``on_error(item, exception)``."""
-    from dask.distributed import as_completed
+    from dask.distributed import as_completed  # noqa: PLC0415 -- dask.distributed only for a cluster run (--serial and mpc-privacy --help never load it)
 
     futures = client.map(run, list(items), key=[f"mpc-privacy-{i}" for i in ids], pure=False)
     by_key = {f.key: item for f, item in zip(futures, items, strict=True)}
@@ -631,9 +631,7 @@ def _local_client(workers: int) -> Any:
     loopback at a free port (``None`` would take the scheduler's host but the fixed port 8787, which
     a second study on this host would find taken). Workers and nannies listen on ``host`` too.
     """
-    import logging
-
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import Client, LocalCluster  # noqa: PLC0415 -- dask.distributed only for a cluster run (--serial and mpc-privacy --help never load it)
 
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                            dashboard_address=LOOPBACK_ANY_PORT, worker_dashboard_address=None,
@@ -684,7 +682,7 @@ def stream_map(run: Callable[[Any], dict[str, Any]], items: Sequence[Any], ids: 
         todo = todo[: max(0, int(limit))]
     client = None
     if scheduler is not None:
-        from dask.distributed import Client
+        from dask.distributed import Client  # noqa: PLC0415 -- dask.distributed only for a cluster run (--serial and mpc-privacy --help never load it)
 
         engine = f"scheduler {scheduler}"
         if todo:
@@ -810,7 +808,7 @@ def _csv(rows: Sequence[dict[str, Any]]) -> str:
 
 def write_outputs(spec: StudySpec, out: Path, run: StudyRun | None = None) -> dict[str, str]:
     """Write ``table.csv``, ``table.json``, ``summary.json`` and ``report.html``; returns their paths."""
-    from mpc_privacy_attack.studies.report_html import write_study_html
+    from mpc_privacy_attack.studies.report_html import write_study_html  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
     rows = table_rows(spec, out)
     summary = {"name": spec.name, "cells": len(expand_cells(spec)), "rows": len(rows),

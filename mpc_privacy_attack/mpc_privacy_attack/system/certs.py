@@ -27,9 +27,25 @@ import datetime as _dt
 import ipaddress
 import os
 import re
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from mpc_privacy_cloud.ros.transport import (
+    CLOUD_HOST_ROLES,
+    ProfileError,
+    TlsFiles,
+    check_profile,
+    cloud_host_profile,
+    relay_profile,
+    write_profile,
+)
 
 #: A host name as the certificate's CN and DNS subjectAltName (also a file name).
 _HOST_RE = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?$")
@@ -109,11 +125,6 @@ def make_certificates(out: Path, hosts: Sequence[HostSpec], *, days: int = 825,
     dict
         Host name to its :class:`HostCredentials`.
     """
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
     if days < 1:
         raise ValueError("days must be positive")
     out.mkdir(parents=True, exist_ok=True)
@@ -202,8 +213,6 @@ def add_certs_parser(sub: argparse._SubParsersAction) -> None:
 
 def run_certs(args: argparse.Namespace) -> int:
     """``mpc-privacy certs``: make the credentials and print what was written."""
-    import sys
-
     try:
         hosts = parse_hosts(args.hosts)
     except ValueError as exc:
@@ -220,8 +229,6 @@ def run_certs(args: argparse.Namespace) -> int:
 
 def add_link_profile_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``mpc-privacy link-profile`` (writes one host process's Fast DDS profile of the link)."""
-    from mpc_privacy_cloud.ros.transport import CLOUD_HOST_ROLES
-
     c = sub.add_parser("link-profile", help="write the Fast DDS TCP+TLS profile of one process on the cloud link")
     c.add_argument("--role", required=True, choices=("relay", *CLOUD_HOST_ROLES),
                    help="relay (plant host) or a cloud-host process")
@@ -234,17 +241,6 @@ def add_link_profile_parser(sub: argparse._SubParsersAction) -> None:
 
 def run_link_profile(args: argparse.Namespace) -> int:
     """``mpc-privacy link-profile``: write and check the profile; print how to use it."""
-    import sys
-
-    from mpc_privacy_cloud.ros.transport import (
-        ProfileError,
-        TlsFiles,
-        check_profile,
-        cloud_host_profile,
-        relay_profile,
-        write_profile,
-    )
-
     try:
         creds = host_credentials(Path(args.certs).resolve(), args.host)
         tls = TlsFiles(creds.cert_chain_file, creds.private_key_file, creds.ca_file)

@@ -24,6 +24,7 @@ import json
 import sys
 from pathlib import Path
 
+from mpc_privacy_cloud.ros.domains import DomainError
 from mpc_privacy_cloud.ros.main import confine_discovery
 
 
@@ -207,8 +208,6 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mpc-privacy``."""
     confine_discovery()
     args = build_parser().parse_args(argv)
-    from mpc_privacy_cloud.ros.domains import DomainError
-
     try:
         return int(args.func(args))
     except DomainError as exc:  # a bad --domain-id / ROS_DOMAIN_ID, or no free domain left

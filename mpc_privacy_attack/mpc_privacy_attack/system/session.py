@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from mpc_privacy_cloud.qp import DEFAULT_EPS, make_qp_solver
 from mpc_privacy_cloud.ros import topics
 from mpc_privacy_cloud.ros.domains import (
     PEERS_ENV,
@@ -37,6 +38,9 @@ from mpc_privacy_cloud.ros.domains import (
     resolve_domain_pair,
 )
 from mpc_privacy_cloud.ros.main import callback_error_counts, callbacks_run, confine_discovery, make_executor
+from mpc_privacy_plant.certificate_study import ReferenceError, reference_solution
+from mpc_privacy_plant.closed_loop import run_closed_loop
+from mpc_privacy_plant.mechanisms import relative_error
 from mpc_privacy_plant.models import PlantModel, load_model
 
 
@@ -135,11 +139,11 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
         print(f"session: WARNING: {PEERS_ENV} is set: the process keeps its network transport for the cloud "
               "side, so the plant domain is reachable from those peers; across hosts run the proxy with the "
               "relay (mpc_privacy_plant relay) instead", file=sys.stderr)
-    import rclpy
+    import rclpy  # noqa: PLC0415 -- session stays rclpy-free at import (bench, figures); rclpy after confine_transport()
 
-    from mpc_privacy_cloud.cloud_node import CloudNode
-    from mpc_privacy_plant.plant_node import PlantNode
-    from mpc_privacy_plant.proxy_node import ProxyNode
+    from mpc_privacy_cloud.cloud_node import CloudNode  # noqa: PLC0415 -- session stays rclpy-free at import (bench, figures); rclpy after confine_transport()
+    from mpc_privacy_plant.plant_node import PlantNode  # noqa: PLC0415 -- session stays rclpy-free at import (bench, figures); rclpy after confine_transport()
+    from mpc_privacy_plant.proxy_node import ProxyNode  # noqa: PLC0415 -- session stays rclpy-free at import (bench, figures); rclpy after confine_transport()
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -153,7 +157,7 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
     executor = make_executor(config.executor, context=ctx)  # spins the nodes of both contexts
     nodes: list[Any] = []
     try:
-        from rclpy.parameter import Parameter
+        from rclpy.parameter import Parameter  # noqa: PLC0415 -- session stays rclpy-free at import (bench, figures); rclpy after confine_transport()
 
         def params(**kw: Any) -> list[Parameter]:
             return [Parameter(k, value=v) for k, v in kw.items()]
@@ -177,7 +181,7 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
 
         def join_observers() -> None:
             if config.record:
-                from mpc_privacy_attack.recorder_node import RecorderNode
+                from mpc_privacy_attack.recorder_node import RecorderNode  # noqa: PLC0415 -- session stays rclpy-free at import (bench, figures); rclpy after confine_transport()
 
                 if cloud_domain_id is None:
                     observers["recorder"] = RecorderNode(context=ctx, bag_path=out / "bag")
@@ -185,7 +189,7 @@ def run_session(config: SessionConfig, out: Path | str, *, model: PlantModel | N
                     observers["recorder"] = RecorderNode(context=ctx, bag_path=out / "bag", side="plant")
                     observers["cloud_recorder"] = RecorderNode(context=cloud_ctx, bag_path=out / "bag", side="cloud")
             if config.eavesdrop:
-                from mpc_privacy_attack.eavesdropper_node import EavesdropperNode
+                from mpc_privacy_attack.eavesdropper_node import EavesdropperNode  # noqa: PLC0415 -- session stays rclpy-free at import (bench, figures); rclpy after confine_transport()
 
                 observers["eavesdropper"] = EavesdropperNode(context=cloud_ctx)
             for node in observers.values():
@@ -275,10 +279,6 @@ def accuracy(model: PlantModel, N: int, states: list[np.ndarray], decisions: lis
     solve is DAQP at the cloud's default settings (eps 1e−9) on the plain problem of every
     answered state, one workspace reused (as a local controller would run it).
     """
-    from mpc_privacy_cloud.qp import DEFAULT_EPS, make_qp_solver
-    from mpc_privacy_plant.certificate_study import ReferenceError, reference_solution
-    from mpc_privacy_plant.mechanisms import relative_error
-
     mpc = model.dense(N)
     chosen = [d for d in decisions if d.step < len(states) and (d.z is not None or d.z_raw is not None)]
     pairs = [(mpc.linear_term(states[d.step]), mpc.rhs(states[d.step])) for d in chosen]
@@ -323,8 +323,6 @@ def build_summary(config: SessionConfig, model: PlantModel, plant: Any, proxy: A
     subscription callback raised and :func:`~mpc_privacy_cloud.ros.main.guarded` caught (``{}``
     in a healthy run).
     """
-    from mpc_privacy_plant.closed_loop import run_closed_loop
-
     y = np.asarray(plant.log.y[:-1])
     u = np.asarray(plant.log.u)
     K = len(u)

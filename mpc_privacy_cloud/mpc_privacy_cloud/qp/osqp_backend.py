@@ -136,7 +136,7 @@ class OsqpQPSolver:
         check_options(eps, max_iter, time_limit)
         if not osqp_available():
             raise BackendUnavailableError("the optional QP back-end 'osqp' is not installed (requirements/bench.txt)")
-        import osqp  # optional (requirements/bench.txt): imported here so this module loads without it
+        import osqp  # noqa: PLC0415 -- optional (requirements/bench.txt): this module loads without it
 
         self.n_variables = self.hessian.size
         self.n_constraints = int(G_.shape[0])

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import hashlib
 import os
 import random
 import socket
@@ -340,9 +341,9 @@ def init_context(domain_id: int, *, discovery_range: str | None = None, static_p
     signals themselves, :mod:`mpc_privacy_cloud.ros.main`); the caller shuts it down
     (``rclpy.shutdown(context=ctx)``).
     """
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
+    import rclpy  # noqa: PLC0415 -- ros.domains stays rclpy-free (the CLI and launch files use it before any ROS)
+    from rclpy.context import Context  # noqa: PLC0415 -- ros.domains stays rclpy-free (the CLI and launch files use it before any ROS)
+    from rclpy.signals import SignalHandlerOptions  # noqa: PLC0415 -- ros.domains stays rclpy-free (the CLI and launch files use it before any ROS)
 
     ctx = Context()
     with discovery_environment(discovery_range, static_peers):
@@ -404,8 +405,6 @@ def loopback_profile() -> Path:
     and the plant-side recorder. Written once per content to ``$MPC_PRIVACY_PROFILE_DIR`` (default
     ``/tmp/mpc-privacy-fastdds``); returns its path.
     """
-    import hashlib
-
     directory = Path(os.environ.get(PROFILE_DIR_ENV) or "/tmp/mpc-privacy-fastdds")
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"loopback-{hashlib.sha256(_LOOPBACK_XML.encode()).hexdigest()[:12]}.xml"

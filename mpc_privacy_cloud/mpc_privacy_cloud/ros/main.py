@@ -20,12 +20,18 @@ are recorded and change nothing.
 
 from __future__ import annotations
 
+import importlib
 import io
 import os
 import signal
 import sys
+import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
+
+from mpc_privacy_cloud.errors import ParameterError
+from mpc_privacy_cloud.ros.local_transport import clean_for_this_process
 
 DISCOVERY_RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 #: Exit code of an executable that cannot start with the parameter values it was given.
@@ -70,7 +76,7 @@ def make_executor(kind: str | None = None, context: Any = None) -> Any:
     ``spin_once(timeout_sec)`` and ``shutdown``, all the workspace uses.
     """
     if executor_kind(kind) == "events":
-        from rclpy.experimental import EventsExecutor
+        from rclpy.experimental import EventsExecutor  # noqa: PLC0415 -- ros.main stays rclpy-free at import (executables.py loads it before rclpy)
 
         # EventsExecutor() calls faulthandler.enable(), which needs sys.stderr to have a file
         # descriptor; under pytest's capture, in a notebook or with a redirected stream it has none
@@ -84,7 +90,7 @@ def make_executor(kind: str | None = None, context: Any = None) -> Any:
             return EventsExecutor(context=context)
         finally:
             sys.stderr = stream
-    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415 -- ros.main stays rclpy-free at import (executables.py loads it before rclpy)
 
     return SingleThreadedExecutor(context=context)
 
@@ -141,8 +147,6 @@ def run_executable(module: str) -> int:
     or SIGTERM during the start-up imports (rclpy and the node module, 0.3–0.8 s) is a clean stop
     (exit 0) and not a ``KeyboardInterrupt`` traceback.
     """
-    import importlib
-
     handle_stop_signals()
     return int(importlib.import_module(module).main())
 
@@ -154,7 +158,7 @@ def _teardown(node: Any, executor: Any) -> None:
     first (``on_shutdown``), then ``close()`` (if the node has one, e.g. the recorder's bag),
     then the node is removed from ``executor`` and destroyed.
     """
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: PLC0415 -- ros.main stays rclpy-free at import
 
     if callable(getattr(node, "trigger_shutdown", None)) and not getattr(node, "finished", False):
         try:
@@ -186,22 +190,16 @@ def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None) -> i
     """
     confine_discovery()
     stop = handle_stop_signals()  # before rclpy is even imported: a signal during start-up is a clean stop too
-    import time
-
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.logging import get_logger
-    from rclpy.signals import SignalHandlerOptions
-
-    from mpc_privacy_cloud.ros.params import ParameterError
+    import rclpy  # noqa: PLC0415 -- rclpy only once the stop-signal handlers are installed (a Ctrl-C during start-up is a clean stop)
+    from rclpy.executors import ExternalShutdownException  # noqa: PLC0415 -- rclpy only once the stop-signal handlers are installed
+    from rclpy.logging import get_logger  # noqa: PLC0415 -- rclpy only once the stop-signal handlers are installed
+    from rclpy.signals import SignalHandlerOptions  # noqa: PLC0415 -- rclpy only once the stop-signal handlers are installed
 
     try:
         kind = executor_kind()
     except ValueError as exc:  # a wrong $MPC_PRIVACY_EXECUTOR: one ERROR line, like a wrong parameter
         get_logger("mpc_privacy").error(str(exc))
         return EXIT_BAD_PARAMETER
-    from mpc_privacy_cloud.ros.local_transport import clean_for_this_process
-
     # shared-memory files of this domain's ports left by killed processes (no stale-port warnings)
     cleaned = clean_for_this_process()
     rclpy.init(args=list(args) if args is not None else None, signal_handler_options=SignalHandlerOptions.NO)
@@ -247,8 +245,6 @@ def guarded(node: Any, topic: str, callback: Callable[[Any], None]) -> Callable[
     executor, where it would end the node — and, in ``mpc-privacy session``, every node on that
     executor. ``mpc-privacy session`` reports the counts in summary.json (``callback_errors``).
     """
-    from collections import Counter
-
     if not hasattr(node, "callback_errors"):
         node.callback_errors = Counter()
         node.callbacks_run = 0  # messages handled (with or without an error): progress, for quiescence

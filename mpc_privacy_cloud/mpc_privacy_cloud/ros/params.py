@@ -20,6 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+
 from mpc_privacy_cloud.errors import ParameterError  # defined with the project's other errors
 
 #: A plain validator: returns an error text, or None when the value is valid.
@@ -70,8 +73,6 @@ class Rule:
         floating-point one a ``FloatingPointRange`` (rclpy's ranges are closed: an open end is
         kept in the range and refused by the rule, and ``additional_constraints`` says so).
         """
-        from rcl_interfaces.msg import FloatingPointRange, IntegerRange
-
         descriptor.additional_constraints = f"must be {self.allowed}"
         if self.choices:
             descriptor.description += f" (one of: {', '.join(repr(c) for c in self.choices)})"
@@ -150,9 +151,6 @@ class ParameterSet:
 
     def __init__(self, node: Any, spec: dict[str, tuple], *,
                  configurable: Callable[[], bool] | None = None) -> None:
-        from rcl_interfaces.msg import ParameterDescriptor
-        from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-
         self._node = node
         self._configurable = configurable
         self._rules: dict[str, Validator] = {name: entry[2] for name, entry in spec.items() if entry[2] is not None}
@@ -193,8 +191,6 @@ class ParameterSet:
         return overrides[name].value if name in overrides else default
 
     def _on_set(self, params: list) -> Any:
-        from rcl_interfaces.msg import SetParametersResult
-
         for p in params:
             if p.name in self._configurable_names and self._configurable is not None and not self._configurable():
                 return SetParametersResult(successful=False, reason=(

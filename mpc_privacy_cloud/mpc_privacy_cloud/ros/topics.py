@@ -42,7 +42,7 @@ CLOUD_TOPICS = (QP_STRUCTURE, QP_INSTANCE, QP_SOLUTION, SEPARATE_HANDSHAKE)
 @cache
 def structure_qos():
     """Reliable, transient_local, keep last 1 (see the module docstring)."""
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: PLC0415 -- ros.topics stays rclpy-free (bag.py's offline readers use the names)
 
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -59,7 +59,7 @@ STREAM_DEPTH = 5000
 @cache
 def stream_qos():
     """Reliable, volatile, keep last :data:`STREAM_DEPTH`."""
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: PLC0415 -- ros.topics stays rclpy-free (bag.py's offline readers use the names)
 
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
@@ -100,7 +100,7 @@ def status_qos() -> Any:
 
 @cache
 def _keep_all(latched: bool) -> Any:
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: PLC0415 -- ros.topics stays rclpy-free (bag.py's offline readers use the names)
 
     return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
@@ -119,7 +119,7 @@ def recorder_qos(topic: str) -> Any:
 
 
 def _compatible(publisher_qos: Any, subscription_qos: Any) -> bool:
-    from rclpy.qos import QoSCompatibility, qos_check_compatible
+    from rclpy.qos import QoSCompatibility, qos_check_compatible  # noqa: PLC0415 -- ros.topics stays rclpy-free (bag.py's offline readers use the names)
 
     return qos_check_compatible(publisher_qos, subscription_qos)[0] != QoSCompatibility.ERROR
 

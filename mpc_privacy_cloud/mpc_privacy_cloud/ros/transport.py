@@ -46,6 +46,8 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import ssl
+import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -227,9 +229,6 @@ def check_profile(path: Path, *, require_tls: bool = True) -> dict[str, object]:
     ProfileError
         Saying what is wrong.
     """
-    import ssl
-    import xml.etree.ElementTree as ET
-
     try:
         root = ET.parse(path).getroot()
     except (OSError, ET.ParseError) as exc:

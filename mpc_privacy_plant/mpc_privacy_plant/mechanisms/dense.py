@@ -325,7 +325,7 @@ class DenseMechanism(KeyIdentity):
     def certifier_of(self, instance_index: int) -> KKTCertifier:
         """The KKT certifier of the epoch instance ``instance_index`` was issued in (built once per
         epoch: the key-dependent constants of its tolerances; UnknownInstanceError)."""
-        from mpc_privacy_plant.certificate import KKTCertifier
+        from mpc_privacy_plant.certificate import KKTCertifier  # noqa: PLC0415 -- import cycle: certificate -> mechanisms.keys -> mechanisms/__init__ -> dense
 
         ep, _ = self._epochs.lookup(instance_index)
         if ep.certifier is None:

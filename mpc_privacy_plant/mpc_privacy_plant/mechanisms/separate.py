@@ -447,7 +447,7 @@ class SeparateMechanism(KeyIdentity):
 
     def _certifier(self, hs: SeparateHandshake) -> tuple[SeparateCloudMPC, object]:
         """The cloud's QP of handshake ``hs`` and its certifier (once per epoch; the last 8 kept)."""
-        from mpc_privacy_plant.certificate import CertificateError, KKTCertifier
+        from mpc_privacy_plant.certificate import CertificateError, KKTCertifier  # noqa: PLC0415 -- import cycle: certificate -> mechanisms -> separate
 
         entry = self._certifiers.get(hs.epoch)
         if entry is None:

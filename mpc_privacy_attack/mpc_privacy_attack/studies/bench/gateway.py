@@ -18,6 +18,8 @@ from typing import Any
 
 from mpc_privacy_attack.studies.bench.section import BenchContext, Section, md_table
 from mpc_privacy_attack.studies.bench.stats import dist
+from mpc_privacy_attack.system.session import SessionConfig, run_session
+from mpc_privacy_cloud.ros.domains import resolve_domain_pair
 
 #: Goal of issue 14: the gateway adds at most this much to the median step latency (ms).
 GOAL_MS = 0.2
@@ -25,9 +27,6 @@ GOAL_MS = 0.2
 
 def run(ctx: BenchContext) -> dict[str, Any]:
     """Run ``rounds`` pairs of sessions (one domain, two domains) and compare their step latencies."""
-    from mpc_privacy_attack.system.session import SessionConfig, run_session
-    from mpc_privacy_cloud.ros.domains import resolve_domain_pair
-
     steps, rounds, horizon = (40, 2, 5) if ctx.quick else (300, 3, 20)
     plant_domain, cloud_domain = resolve_domain_pair(ctx.domain_id, None)
     ctx.say(f"bench: gateway ({rounds} x 2 sessions of {steps} steps, N = {horizon}; domains {plant_domain}, "

@@ -39,8 +39,7 @@ def memory_child(mode: str, N: int, steps: int, out: str, domain: int, seed: int
 
     Raises BenchError for an unknown ``mode``.
     """
-    # here, not at the top: this module stays free of rclpy; every child imports what a session imports
-    import rclpy  # noqa: F401
+    import rclpy  # noqa: F401, PLC0415 -- this module stays rclpy-free; every child imports what a session imports
 
     if mode == "inprocess":
         model = load_model()

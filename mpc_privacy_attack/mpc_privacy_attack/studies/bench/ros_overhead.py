@@ -38,10 +38,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rosbags.highlevel import AnyReader
 
+import mpc_privacy_attack.system.session as session
 from mpc_privacy_attack.studies.bench.problem import distribution
 from mpc_privacy_attack.studies.bench.section import BenchContext, Section, cell, md_table
 from mpc_privacy_attack.studies.bench.stats import dist
+from mpc_privacy_attack.system.pipeline import Pipeline
+from mpc_privacy_attack.system.session import SessionConfig, run_session
+from mpc_privacy_cloud.ros import topics
+from mpc_privacy_cloud.ros.local_transport import clean_stale_shm
+from mpc_privacy_cloud.service import CloudService
+from mpc_privacy_plant.closed_loop import run_closed_loop
+from mpc_privacy_plant.proxy_core import ProxyCore
 
 __all__ = ["SECTION", "Sizes", "five_process_run", "inprocess_latency", "session_latency"]
 
@@ -79,11 +88,6 @@ def _median(values: list[float | None]) -> float | None:
 def inprocess_latency(model: Any, N: int, steps: int, *, solver: str, seed: int, mechanism: str,
                       key_distribution: str) -> dict[str, Any]:
     """Per-step latency (ms) of the session's data path without ROS (proxy core → cloud service)."""
-    from mpc_privacy_attack.system.pipeline import Pipeline
-    from mpc_privacy_cloud.service import CloudService
-    from mpc_privacy_plant.closed_loop import run_closed_loop
-    from mpc_privacy_plant.proxy_core import ProxyCore
-
     proxy = ProxyCore(model, N, mechanism, distribution=distribution(key_distribution), seed=seed)
     res = run_closed_loop(model, N, steps, controller=Pipeline(proxy, CloudService(backend=solver)))
     return dist(res.step_time.tolist())
@@ -93,8 +97,6 @@ def session_latency(model: Any, N: int, steps: int, workdir: Path, *, domain_id:
                     seed: int, mechanism: str, key_distribution: str, executor: str, eavesdrop: bool = False,
                     record: bool = False) -> dict[str, Any]:
     """One in-process ROS session: its step latency (ms), wall time and what the eavesdropper skipped."""
-    from mpc_privacy_attack.system.session import SessionConfig, run_session
-
     out = workdir / f"s_{executor}_N{N}_{solver}_{int(eavesdrop)}{int(record)}_{time.monotonic_ns()}"
     t0 = time.perf_counter()
     summary = run_session(SessionConfig(mechanism=mechanism, horizon=N, steps=steps, seed=seed,
@@ -111,7 +113,7 @@ def session_latency(model: Any, N: int, steps: int, workdir: Path, *, domain_id:
 
 
 def _executable(pkg: str, exe: str) -> str:
-    from ament_index_python.packages import get_package_prefix
+    from ament_index_python.packages import get_package_prefix  # noqa: PLC0415 -- a ROS package: the bench imports every section without ROS
 
     return str(Path(get_package_prefix(pkg)) / "lib" / pkg / exe)
 
@@ -127,11 +129,6 @@ def five_process_run(N: int, steps: int, workdir: Path, *, domain_id: int, solve
     per-step latency (input stamp − state stamp of step k, ms; the plant's apply adds a few
     microseconds) and the processes' exit codes.
     """
-    from rosbags.highlevel import AnyReader
-
-    from mpc_privacy_cloud.ros import topics
-    from mpc_privacy_cloud.ros.local_transport import clean_stale_shm
-
     clean_stale_shm(domain_id)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain_id),
                MPC_PRIVACY_EXECUTOR=executor)
@@ -190,11 +187,10 @@ def _rss_mib() -> float:
 def memory_child(N: int, steps: int, history: int, domain_id: int, out: str) -> None:
     """Body of the long-run child: a realtime-free session of ``steps`` steps, the plant's log and
     the proxy's decisions bounded to ``history``, RSS sampled every 0.25 s; prints one JSON line."""
-    from rclpy.parameter import Parameter
+    from rclpy.parameter import Parameter  # noqa: PLC0415 -- the bench imports every section without rclpy; the child loads it
 
-    import mpc_privacy_attack.system.session as session
-    import mpc_privacy_plant.plant_node as plant_node
-    from mpc_privacy_plant.proxy_node import ProxyNode
+    import mpc_privacy_plant.plant_node as plant_node  # noqa: PLC0415 -- the bench imports every section without rclpy; the child loads it
+    from mpc_privacy_plant.proxy_node import ProxyNode  # noqa: PLC0415 -- the bench imports every section without rclpy; the child loads it
 
     ProxyNode.decisions_kept = history
     plants: list[Any] = []

@@ -84,7 +84,7 @@ def run_bench(out: Path, *, quick: bool = False, config: BenchConfig | None = No
     picked and claimed for this process (:func:`~mpc_privacy_cloud.ros.domains.resolve_domain_id`).
     Raises BenchError for unknown sections (nothing is written then).
     """
-    from mpc_privacy_attack.studies.bench.table import format_table
+    from mpc_privacy_attack.studies.bench.table import format_table  # noqa: PLC0415 -- import cycle: bench.table imports runner.sections
 
     cfg = config or (BenchConfig.quick() if quick else BenchConfig.full())
     chosen = _selected(cfg, sections())
@@ -134,7 +134,7 @@ def run_bench(out: Path, *, quick: bool = False, config: BenchConfig | None = No
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m mpc_privacy_attack.studies.bench --out FILE [--quick] [--markdown FILE]``: run, print the
     markdown, write the JSON (and the markdown)."""
-    from mpc_privacy_attack.studies.bench.table import format_table
+    from mpc_privacy_attack.studies.bench.table import format_table  # noqa: PLC0415 -- import cycle: bench.table imports runner.sections
 
     known = sections()
     ap = argparse.ArgumentParser(prog="mpc-privacy bench", description="performance figures, side by side")
