@@ -378,43 +378,16 @@ def _cell_row(cell: Cell) -> dict[str, Any]:
             "seed": cell.seed, "steps": cell.steps}
 
 
-class _AttackTap:
-    """A pipeline tap feeding the live eavesdropper core what the cloud sees (protocol dataclasses).
-
-    TODO(lead): the same as :class:`mpc_privacy_attack.system.pipeline.EavesdropperTap` once that
-    tap passes the protocol dataclasses the core takes now (issue 13/H1: no dicts); then use it.
-    """
-
-    def __init__(self) -> None:
-        from mpc_privacy_attack.eavesdropper_core import EavesdropperCore  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
-
-        self.core = EavesdropperCore()
-        self.estimates: list[Any] = []
-
-    def __call__(self, traffic: Any) -> None:
-        from mpc_privacy_attack.system.pipeline import INSTANCE, STRUCTURE  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
-        from mpc_privacy_cloud.mpc.separate import SeparateHandshake  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
-
-        msg = traffic.message
-        if traffic.kind == STRUCTURE:
-            out = self.core.on_handshake(msg) if isinstance(msg, SeparateHandshake) else self.core.on_structure(msg)
-        elif traffic.kind == INSTANCE:
-            out = self.core.on_instance(msg)
-        else:
-            out = self.core.on_solution(msg)
-        self.estimates.extend(out)
-
-
 def _compute(cell: Cell) -> dict[str, Any]:
     """Run the cell: the closed loop through the pipeline with the eavesdropper tap, then score."""
-    from mpc_privacy_attack.system.pipeline import Pipeline  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
+    from mpc_privacy_attack.system.pipeline import EavesdropperTap, Pipeline  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
     from mpc_privacy_plant.proxy_core import ProxyCore  # noqa: PLC0415 -- loaded only when cells run (mpc-privacy --help imports this module for its parser)
 
     model, _, minimal_order, rel_degree, min_eig = _plant_of(cell)
     full_eig = np.linalg.eigvals(model.A)
     proxy = ProxyCore(model, cell.horizon, cell.mechanism, seed=_seed(cell.seed, "key", cell.mechanism),
                       rekey_every=cell.rekey_every)
-    tap = _AttackTap()
+    tap = EavesdropperTap()
     pipe = Pipeline(proxy, taps=[tap])
     x = np.asarray(model.x0, dtype=np.float64).copy()
     ys = []
@@ -426,7 +399,7 @@ def _compute(cell: Cell) -> dict[str, Any]:
             raise FloatingPointError(f"the closed loop diverged at step {k}")
     attacks: dict[str, dict[str, Any]] = {}
     exact_wrong = 0
-    for est in tap.estimates:
+    for _step, est in tap.estimates:
         err_full = _eig_errors(est.eigenvalues, est.sign_ambiguous, full_eig)
         err_min = _eig_errors(est.eigenvalues, est.sign_ambiguous, min_eig)
         err = min(err_full, err_min)
