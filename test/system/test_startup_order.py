@@ -79,13 +79,16 @@ def test_any_start_order_gives_a_complete_bag_and_no_fallback(order, tmp_path):
     from mpc_privacy_msgs.msg import ControlInput
 
     bag = tmp_path / "bag"
-    # solution_timeout 5 s (default 1 s): the cloud's first answer includes adopting the structure
-    # (Hessian check, solver set-up, refiner factorisation) in a process that has just started, and
-    # under make test's -n auto five such processes share two cores with another worker: a 1 s
-    # deadline there measures the machine's load, not the start order this test is about (measured:
-    # 1.5 s once in CI, cloud_last). A late answer would still be a fallback, and is asserted absent.
+    # solution_timeout 5 s (default 1 s) and the plant's deadline 10 s (default 2 s): the cloud's
+    # first answer includes adopting the structure (Hessian check, solver set-up, refiner
+    # factorisation) in a process that has just started, and under make test's -n auto five such
+    # processes share two cores with another worker: the default deadlines there measure the
+    # machine's load, not the start order this test is about (measured in CI, cloud_last: the first
+    # answer after 1.5 s and after ~2 s, every later one within milliseconds). A late answer is still
+    # a fallback or a held input, and both are asserted absent.
     overrides = {"cloud": [], "eavesdropper": [], "proxy": [f"horizon:={N}", "solution_timeout:=5.0"],
-                 "plant": [f"steps:={K}", "wait_for_recorder:=true"], "recorder": [f"bag_path:={bag}"]}
+                 "plant": [f"steps:={K}", "wait_for_recorder:=true", "deadline:=10.0"],
+                 "recorder": [f"bag_path:={bag}"]}
     logs = {name: tmp_path / f"{name}.log" for name in PACKAGES}
     procs: dict[str, subprocess.Popen] = {}
     codes: dict[str, int] = {}
